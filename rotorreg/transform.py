@@ -1,0 +1,224 @@
+"""Rigid and similarity transforms: rotation, translation, scale; apply, invert, compose, serialise.
+
+Convention: a transform ``T_target_source`` maps source coordinates into the target frame,
+``target ≈ scale · R · source + t``. Points are rows, so for an ``(N, 3)`` array
+``T.apply(P) == scale * P @ R.T + t``. Quaternions are Hamilton, scalar first ``(w, x, y, z)``,
+with ``w >= 0``. The 4×4 matrix is row-major and acts on column vectors ``[x, y, z, 1]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "Transform",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "canonical_quaternion",
+]
+
+
+def canonical_quaternion(q) -> np.ndarray:
+    """Normalise ``(..., 4)`` quaternions and flip their sign so that ``w >= 0``."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def quaternion_to_matrix(q) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (yy + zz)
+    R[..., 0, 1] = 2 * (xy - wz)
+    R[..., 0, 2] = 2 * (xz + wy)
+    R[..., 1, 0] = 2 * (xy + wz)
+    R[..., 1, 1] = 1 - 2 * (xx + zz)
+    R[..., 1, 2] = 2 * (yz - wx)
+    R[..., 2, 0] = 2 * (xz - wy)
+    R[..., 2, 1] = 2 * (yz + wx)
+    R[..., 2, 2] = 1 - 2 * (xx + yy)
+    return R
+
+
+def matrix_to_quaternion(R) -> np.ndarray:
+    """Unit quaternions ``(..., 4)``, ``(w, x, y, z)`` with ``w >= 0``, of rotation matrices ``(..., 3, 3)``.
+
+    Shepperd's method: of the four candidate formulas it uses the one with the largest
+    denominator, so no rotation is special.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack(
+        [
+            np.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
+            np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + 2 * m00 - tr, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
+            np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 + 2 * m11 - tr, R[..., 1, 2] + R[..., 2, 1]], -1),
+            np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 + 2 * m22 - tr], -1),
+        ],
+        -2,
+    )
+    k = np.argmax(np.stack([tr, m00, m11, m22], -1), axis=-1)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    return canonical_quaternion(q)
+
+
+def _as_float_array(name, value, shape_tail) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape[a.ndim - len(shape_tail):] != shape_tail or a.ndim < len(shape_tail):
+        raise InputError(f"expected `{name}` to have shape (..., {', '.join(map(str, shape_tail))}), got {a.shape}")
+    return a
+
+
+class Transform:
+    """A rigid (``scale == 1``) or similarity transform ``T_target_source``, possibly batched.
+
+    Parameters
+    ----------
+    rotation : (..., 3, 3) array_like
+        Proper rotation matrices.
+    translation : (..., 3) array_like
+    scale : float or (...) array_like, optional
+        Uniform scale, 1 for a rigid transform.
+    quaternion : (..., 4) array_like, optional
+        The rotation as a ``(w, x, y, z)`` quaternion, if already known (saves a conversion).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> T = Transform(np.eye(3), [1.0, 2.0, 3.0])
+    >>> T.apply([[0.0, 0.0, 0.0]])
+    array([[1., 2., 3.]])
+    """
+
+    def __init__(self, rotation, translation, scale=1.0, quaternion=None):
+        self.rotation = _as_float_array("rotation", rotation, (3, 3))
+        self.translation = _as_float_array("translation", translation, (3,))
+        self.scale = np.asarray(scale, dtype=np.float64)
+        if self.scale.ndim == 0:
+            self.scale = float(self.scale)
+        self._quaternion = None if quaternion is None else canonical_quaternion(quaternion)
+
+    # --- views -------------------------------------------------------------------------------
+    @property
+    def quaternion(self) -> np.ndarray:
+        """``(..., 4)`` Hamilton quaternion ``(w, x, y, z)``, ``w >= 0``."""
+        if self._quaternion is None:
+            self._quaternion = matrix_to_quaternion(self.rotation)
+        return self._quaternion
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """``(..., 4, 4)`` homogeneous matrix: ``target = matrix @ [source; 1]``."""
+        lead = self.rotation.shape[:-2]
+        M = np.zeros(lead + (4, 4))
+        M[..., :3, :3] = np.asarray(self.scale)[..., None, None] * self.rotation
+        M[..., :3, 3] = self.translation
+        M[..., 3, 3] = 1.0
+        return M
+
+    @property
+    def axis_angle(self):
+        """``(axis (..., 3), angle (...))``: unit axis and angle in radians in ``[0, π]``.
+
+        Computed from the quaternion with ``atan2``, accurate for small and large angles alike.
+        The axis of the identity is ``(1, 0, 0)`` by convention.
+        """
+        q = self.quaternion
+        v = q[..., 1:]
+        s = np.linalg.norm(v, axis=-1)
+        angle = 2.0 * np.arctan2(s, q[..., 0])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            axis = np.where(s[..., None] > 0, v / s[..., None], np.array([1.0, 0.0, 0.0]))
+        return axis, angle
+
+    # --- algebra -----------------------------------------------------------------------------
+    def apply(self, points) -> np.ndarray:
+        """Map ``(..., N, 3)`` source points into the target frame."""
+        P = _as_float_array("points", points, (3,))
+        s = np.asarray(self.scale)[..., None, None]
+        return s * (P @ np.swapaxes(self.rotation, -1, -2)) + self.translation[..., None, :]
+
+    def inverse(self) -> "Transform":
+        """``T_source_target``: maps target coordinates into the source frame."""
+        Rt = np.swapaxes(self.rotation, -1, -2)
+        inv_s = 1.0 / np.asarray(self.scale)
+        t = -inv_s[..., None] * np.einsum("...ij,...j->...i", Rt, self.translation)
+        q = None
+        if self._quaternion is not None:
+            q = self._quaternion * np.array([1.0, -1.0, -1.0, -1.0])
+        return Transform(Rt, t, inv_s if np.ndim(inv_s) else float(inv_s), q)
+
+    def compose(self, other: "Transform") -> "Transform":
+        """``self ∘ other``: apply ``other`` first, then ``self``."""
+        R = self.rotation @ other.rotation
+        s_self = np.asarray(self.scale)
+        t = s_self[..., None] * np.einsum("...ij,...j->...i", self.rotation, other.translation) + self.translation
+        s = s_self * np.asarray(other.scale)
+        return Transform(R, t, s if np.ndim(s) else float(s))
+
+    __matmul__ = compose
+
+    # --- serialisation -----------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Plain JSON-ready values (lists and floats) of a single (unbatched) transform."""
+        if self.rotation.ndim != 2:
+            raise InputError(f"to_dict() needs a single transform, got a batch of shape {self.rotation.shape[:-2]}")
+        axis, angle = self.axis_angle
+        return {
+            "matrix": self.matrix.tolist(),
+            "rotation": {
+                "matrix": self.rotation.tolist(),
+                "quaternion_wxyz": self.quaternion.tolist(),
+                "axis": axis.tolist(),
+                "angle_deg": math.degrees(float(angle)),
+            },
+            "translation": self.translation.tolist(),
+            "scale": float(self.scale),
+        }
+
+    @classmethod
+    def from_matrix(cls, matrix, *, atol: float = 1e-6) -> "Transform":
+        """Read a ``(4, 4)`` rigid or similarity matrix; raise :class:`InputError` if it is neither."""
+        M = np.asarray(matrix, dtype=np.float64)
+        if M.shape != (4, 4):
+            raise InputError(f"expected a 4x4 matrix, got shape {M.shape}")
+        if not np.all(np.isfinite(M)):
+            raise InputError("expected a finite 4x4 matrix, found NaN or Inf")
+        if not np.allclose(M[3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=atol):
+            raise InputError(f"expected the last row of the 4x4 matrix to be [0 0 0 1], got {M[3].tolist()}")
+        A = M[:3, :3]
+        det = np.linalg.det(A)
+        if not det > 0:
+            raise InputError(f"expected a rotation block with positive determinant, got det = {det:.6g}")
+        s = float(np.cbrt(det))
+        R = A / s
+        err = np.abs(R @ R.T - np.eye(3)).max()
+        if err > atol:
+            raise InputError(f"expected the 3x3 block to be a scaled rotation, but R·Rᵀ differs from I by {err:.3g}")
+        q = matrix_to_quaternion(R)
+        R = quaternion_to_matrix(q) if err > 1e-12 else R
+        return cls(R, M[:3, 3], s if abs(s - 1.0) > 1e-12 else 1.0, q)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Transform":
+        """Inverse of :meth:`to_dict` (also accepts the full ``rotorreg align`` JSON)."""
+        if not isinstance(d, dict) or "matrix" not in d:
+            raise InputError("expected a transform object with a 'matrix' entry")
+        return cls.from_matrix(d["matrix"])
+
+    def __repr__(self) -> str:
+        if self.rotation.ndim == 2:
+            axis, angle = self.axis_angle
+            return (f"Transform(angle={math.degrees(float(angle)):.6g} deg, axis={np.round(axis, 6).tolist()}, "
+                    f"translation={self.translation.tolist()}, scale={self.scale})")
+        return f"Transform(batch={self.rotation.shape[:-2]})"
