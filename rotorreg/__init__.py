@@ -3,10 +3,17 @@
 __version__ = "0.1.0"
 
 from .errors import DegenerateError, DependencyError, EstimationError, FileError, InputError, RotorregError, UsageError
+from .register import METHODS, Registration, RotationEstimate, estimate_rotation, register
 from .transform import Transform
 
 __all__ = [
     "__version__",
+    "estimate_rotation",
+    "register",
+    "METHODS",
+    "RotationEstimate",
+    "Registration",
+    "Transform",
     "RotorregError",
     "InputError",
     "FileError",
@@ -14,5 +21,4 @@ __all__ = [
     "DependencyError",
     "DegenerateError",
     "EstimationError",
-    "Transform",
 ]

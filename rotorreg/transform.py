@@ -19,6 +19,7 @@ __all__ = [
     "quaternion_to_matrix",
     "matrix_to_quaternion",
     "canonical_quaternion",
+    "rotation_entries",
 ]
 
 
@@ -29,24 +30,23 @@ def canonical_quaternion(q) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = np.moveaxis(q, -1, 0)
+def rotation_entries(w, x, y, z):
+    """The 9 entries (row-major) of the rotation matrix of a unit quaternion; floats or arrays."""
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (yy + zz)
-    R[..., 0, 1] = 2 * (xy - wz)
-    R[..., 0, 2] = 2 * (xz + wy)
-    R[..., 1, 0] = 2 * (xy + wz)
-    R[..., 1, 1] = 1 - 2 * (xx + zz)
-    R[..., 1, 2] = 2 * (yz - wx)
-    R[..., 2, 0] = 2 * (xz - wy)
-    R[..., 2, 1] = 2 * (yz + wx)
-    R[..., 2, 2] = 1 - 2 * (xx + yy)
-    return R
+    return (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )
+
+
+def quaternion_to_matrix(q) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in ``(w, x, y, z)`` order."""
+    q = np.asarray(q, dtype=np.float64)
+    entries = rotation_entries(*np.moveaxis(q, -1, 0))
+    return np.stack(entries, axis=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quaternion(R) -> np.ndarray:

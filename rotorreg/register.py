@@ -1,0 +1,594 @@
+"""The application functions: :func:`estimate_rotation` (weighted Wahba) and :func:`register` (rigid or
+similarity alignment of corresponding points), with validation, centring, diagnostics and residuals.
+
+Arrays are ``(N, 3)`` or batched ``(..., N, 3)``; computation is in float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import rotor as _rotor
+from .baselines import horn_from_covariance, svd_from_covariance
+from .errors import DegenerateError, EstimationError, InputError
+from .transform import Transform, quaternion_to_matrix, rotation_entries
+
+__all__ = [
+    "METHODS",
+    "DEGENERATE_BELOW",
+    "ILL_CONDITIONED_BELOW",
+    "RotationEstimate",
+    "Registration",
+    "estimate_rotation",
+    "register",
+]
+
+#: The estimators behind ``method=``: the singularity-free default, the paper as published, and two
+#: references (SVD/Kabsch with the reflection fix, Horn's eigenvector by ``eigh``).
+METHODS = ("rotor", "paper", "svd", "horn")
+#: ``g_H`` below this: the rotation is not determined by the data (NOTES.md).
+DEGENERATE_BELOW = 1e-10
+#: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
+ILL_CONDITIONED_BELOW = 1e-4
+
+_SMALL_N = 512          # up to here one (N, 6) Gram product is fastest
+_HUGE = 2.0**900        # sums of squares outside [_TINY, _HUGE] are recomputed on rescaled data
+_TINY = 2.0**-900
+
+
+# --- validation ----------------------------------------------------------------------------------
+
+def _as_points(name, value) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"expected `{name}` to be a numeric array of shape (..., N, 3), "
+                         f"got {type(value).__name__}") from None
+    if a.ndim < 2 or a.shape[-1] != 3:
+        raise InputError(f"expected `{name}` to have shape (N, 3) or (..., N, 3), got {a.shape}")
+    return a
+
+
+def _first_index(mask: np.ndarray):
+    idx = tuple(int(i) for i in np.argwhere(mask)[0])
+    return idx[0] if len(idx) == 1 else idx
+
+
+def _nonfinite_error(name: str, a: np.ndarray) -> InputError:
+    bad = ~np.isfinite(a).all(axis=-1)
+    first = _first_index(bad)
+    row = a[first] if isinstance(first, int) else a[first]
+    return InputError(f"`{name}` has {int(bad.sum())} point(s) with NaN or Inf coordinates; "
+                      f"the first is index {first}: {np.asarray(row).tolist()}")
+
+
+def _validate(source, target, weights):
+    P = _as_points("source", source)
+    Q = _as_points("target", target)
+    if P.shape != Q.shape:
+        raise InputError(f"expected `target` to have the shape of `source` {P.shape}, got {Q.shape}")
+    n = P.shape[-2]
+    if n == 0:
+        raise InputError(f"expected at least one point pair, got N = 0 (shape {P.shape})")
+    if weights is None:
+        return P, Q, None
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"expected `weights` to be numeric, got {type(weights).__name__}") from None
+    if w.shape != (n,) and w.shape != P.shape[:-1]:
+        raise InputError(f"expected `weights` to have shape ({n},) or {P.shape[:-1]}, got {w.shape}")
+    if not np.isfinite(w).all():
+        i = _first_index(~np.isfinite(w))
+        raise InputError(f"`weights` must be finite: weights[{i}] = {w[i]}")
+    if (w < 0).any():
+        i = _first_index(w < 0)
+        raise InputError(f"`weights` must be non-negative: weights[{i}] = {w[i]}")
+    total = w.sum(axis=-1)
+    if not (total > 0).all():
+        where = "" if w.ndim == 1 else f" for batch member {_first_index(~(total > 0))}"
+        raise InputError(f"`weights` must not be all zero{where}")
+    if P.ndim > 2 and w.ndim == 1:
+        w = np.broadcast_to(w, P.shape[:-1])
+    return P, Q, w
+
+
+def _check_finite_inputs(P, Q):
+    """Raise the first NaN/Inf as an :class:`InputError`; return if everything is finite."""
+    for name, a in (("source", P), ("target", Q)):
+        if not np.isfinite(a).all():
+            raise _nonfinite_error(name, a)
+
+
+# --- moments: centroids, cross-covariance, sums of squares -----------------------------------------
+
+class _Moments:
+    """What the estimators need of the data: ``B = Σ w p̃ q̃ᵀ`` (9 entries), sums of squares ``Σ w|p̃|²``,
+    ``Σ w|q̃|²``, the centroids (``p̃ = p − p̄`` when centred) and the total weight. Values are in the
+    units of the data divided by ``2**exp_p`` (source) and ``2**exp_q`` (target)."""
+
+    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q")
+
+
+def _small_gram(P, Q, w, centre):
+    """Moments of a small problem from one (7×7) Gram product of ``[P Q 1]``, centred in floats.
+
+    Centring after the product (``B − W p̄ q̄ᵀ``) costs a relative error of about
+    ``ε·(1 + |p̄||q̄|/(σ_p σ_q))``; it is used only while the offsets are at most half the spread
+    (error ≤ 1.25 ε), otherwise the data are centred before the product.
+    """
+    n = P.shape[0]
+    X = np.concatenate((P, Q, np.ones((n, 1))), axis=1)
+    G = (X.T @ X if w is None else X.T @ (X * w[:, None])).tolist()
+    g0, g1, g2, g3, g4, g5, g6 = G
+    b = (g0[3], g0[4], g0[5], g1[3], g1[4], g1[5], g2[3], g2[4], g2[5])
+    spp = g0[0] + g1[1] + g2[2]
+    sqq = g3[3] + g4[4] + g5[5]
+    total = g6[6]
+    if not centre:
+        return b, spp, sqq, total, None
+    s = g6[:6]
+    cs = [v / total for v in s]
+    spp_c = spp - (s[0] * cs[0] + s[1] * cs[1] + s[2] * cs[2])
+    sqq_c = sqq - (s[3] * cs[3] + s[4] * cs[4] + s[5] * cs[5])
+    if spp_c >= 4.0 * (spp - spp_c) and sqq_c >= 4.0 * (sqq - sqq_c):
+        b = tuple(b[3 * i + k] - s[i] * cs[3 + k] for i in range(3) for k in range(3))
+        return b, spp_c, sqq_c, total, cs
+    c = np.array(cs)
+    Xc = X[:, :6] - c
+    G = (Xc.T @ Xc if w is None else Xc.T @ (Xc * w[:, None])).tolist()
+    b = tuple(G[i][3 + k] for i in range(3) for k in range(3))
+    return b, G[0][0] + G[1][1] + G[2][2], G[3][3] + G[4][4] + G[5][5], total, cs
+
+
+def _moments_single(P, Q, w, centre):
+    n = P.shape[0]
+    m = _Moments()
+    m.exp_p = m.exp_q = 0
+    if n <= _SMALL_N:
+        m.b, m.spp, m.sqq, m.total, sums = _small_gram(P, Q, w, centre)
+        if sums is not None:
+            m.cp, m.cq = np.array(sums[:3]), np.array(sums[3:])
+        return m
+    # Large N: column-wise BLAS (gemv/dot) passes; numpy's (N, 3) broadcasting is slow here.
+    if w is None:
+        m.total = float(n)
+        ones = np.ones(n)
+    else:
+        m.total = float(w.sum())
+        ones = w
+    cols = []
+    cents = []
+    for A in (P, Q):
+        if centre:
+            c = (ones @ A) / m.total
+            At = np.empty((3, n))
+            for k in range(3):
+                np.subtract(A[:, k], c[k], out=At[k])
+            r = (At @ ones) / m.total          # residual mean: refines the centroid to full precision
+            cents.append((c + r, r))
+        else:
+            At = A.T
+            cents.append((None, np.zeros(3)))
+        cols.append(At)
+    Pt, Qt = cols
+    (cp, rp), (cq, rq) = cents
+    Qw = Qt if w is None else Qt * w
+    B = np.stack([Pt @ Qw[k] for k in range(3)], axis=1)   # B[i, k] = Σ w p_i q_k
+    B -= m.total * np.outer(rp, rq)
+    if w is None:
+        spp = float(np.vdot(Pt, Pt)) if centre else float(np.vdot(P, P))
+        sqq = float(np.vdot(Qt, Qt)) if centre else float(np.vdot(Q, Q))
+    else:
+        spp = float(np.einsum("kn,kn,n->", Pt, Pt, w))
+        sqq = float(np.einsum("kn,kn,n->", Qt, Qt, w))
+    m.spp = spp - m.total * float(rp @ rp)
+    m.sqq = sqq - m.total * float(rq @ rq)
+    m.b = tuple(B.ravel().tolist())
+    m.cp, m.cq = cp, cq
+    return m
+
+
+def _moments_batch(P, Q, w, centre):
+    m = _Moments()
+    m.exp_p = m.exp_q = 0
+    if w is None:
+        m.total = np.full(P.shape[:-2], float(P.shape[-2]))
+        if centre:
+            m.cp = P.mean(axis=-2)
+            m.cq = Q.mean(axis=-2)
+            P = P - m.cp[..., None, :]
+            Q = Q - m.cq[..., None, :]
+        Qw = Q
+        ww = 1.0
+    else:
+        m.total = w.sum(axis=-1)
+        if centre:
+            m.cp = np.einsum("...n,...nk->...k", w, P) / m.total[..., None]
+            m.cq = np.einsum("...n,...nk->...k", w, Q) / m.total[..., None]
+            P = P - m.cp[..., None, :]
+            Q = Q - m.cq[..., None, :]
+        Qw = Q * w[..., None]
+        ww = w
+    B = np.swapaxes(P, -1, -2) @ Qw
+    m.spp = np.sum(ww * np.einsum("...nk,...nk->...n", P, P), axis=-1)
+    m.sqq = np.sum(ww * np.einsum("...nk,...nk->...n", Q, Q), axis=-1)
+    m.b = tuple(np.ascontiguousarray(np.moveaxis(B.reshape(B.shape[:-2] + (9,)), -1, 0)))
+    return m
+
+
+def _needs_rescale(m) -> bool:
+    """True where the sums of squares or ``B`` over- or underflowed (or NaN/Inf came in)."""
+    if isinstance(m.spp, float):
+        total = m.spp + m.sqq + sum(m.b)
+        if not math.isfinite(total):
+            return True
+        return any(0.0 < v < _TINY or v > _HUGE for v in (m.spp, m.sqq))
+    checks = np.stack([m.spp, m.sqq, *m.b])
+    if not np.isfinite(checks).all():
+        return True
+    squares = checks[:2]
+    return bool(((squares > 0) & ((squares < _TINY) | (squares > _HUGE))).any())
+
+
+def _moments(P, Q, w, centre):
+    """Moments with validity checks; data too large or small for squares is rescaled by powers of 2."""
+    single = P.ndim == 2
+    compute = _moments_single if single else _moments_batch
+    m = compute(P, Q, w, centre)
+    if not _needs_rescale(m):
+        return m
+    _check_finite_inputs(P, Q)   # NaN/Inf are an error; otherwise the sums over- or underflowed
+    exps = []
+    scaled = []
+    for A in (P, Q):
+        top = float(np.abs(A).max())
+        e = math.frexp(top)[1] if top > 0 else 0
+        exps.append(e)
+        scaled.append(np.ldexp(A, -e))
+    m = compute(scaled[0], scaled[1], w, centre)
+    m.exp_p, m.exp_q = exps
+    if centre:
+        m.cp = np.ldexp(m.cp, m.exp_p)
+        m.cq = np.ldexp(m.cq, m.exp_q)
+    return m
+
+
+# --- estimation ----------------------------------------------------------------------------------
+
+def _run_method(method, m, single):
+    """Quaternion (w, x, y, z) arrays/floats, μ1 (in moment units), g_H, iterations, rotation or None."""
+    b = m.b
+    # Cauchy–Schwarz: μ1 ≤ Σ w|p||q| ≤ √(Σw|p|²·Σw|q|²), exact for noise-free data, in any units.
+    bound = math.sqrt(m.spp) * math.sqrt(m.sqq) if single else np.sqrt(m.spp) * np.sqrt(m.sqq)
+    if method == "rotor":
+        q, mu1, gap, its, ok = _rotor.rotor_from_covariance(b, bound)
+        if not (ok if single else np.all(ok)):
+            raise EstimationError("the rotor estimator found no positive-definite shift (non-finite data?)")
+        return q, mu1, gap, its, None
+    if method == "paper":
+        q, mu1, its, ok = _rotor.paper_from_covariance(b, m.spp + m.sqq)
+        if not (ok if single else np.all(ok)):
+            raise EstimationError("method='paper': the sum of the four hyperplane wedges (paper eq. 5.7) is "
+                                  "zero or not finite, so Algorithm 1 gives no rotation for these data")
+        gap = _rotor._gap_from_eigenvalues(_rotor.horn_matrix(b))
+        return q, mu1, (float(gap) if single else gap), its, None
+    B = np.stack(b, axis=-1).reshape(np.shape(b[0]) + (3, 3))
+    if method == "svd":
+        R, qa, mu1, gap = svd_from_covariance(B)
+    elif method == "horn":
+        qa, mu1, gap = horn_from_covariance(B)
+        R = None
+    else:
+        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    q = tuple(qa[..., i] for i in range(4))
+    if single:
+        q = tuple(float(v) for v in q)
+        mu1, gap = float(mu1), float(gap)
+    return q, mu1, gap, 0 * mu1, R
+
+
+def _degenerate_reason(P, Q, index) -> str:
+    p = P if index is None else P[index]
+    n = p.shape[0]
+    if n <= 2:
+        return f"only {n} point pair{'s' if n != 1 else ''} (a rotation needs 3 non-collinear points)"
+    pc = p - p.mean(axis=0)
+    sv = np.linalg.svd(pc, compute_uv=False)
+    if sv[0] == 0:
+        return "all source points coincide"
+    if sv[1] <= 1e-7 * sv[0]:
+        return "the source points are collinear"
+    return "several rotations fit equally well (a symmetric point set, e.g. target = −source)"
+
+
+def _check_degeneracy(gap, allow, P, Q, single):
+    if allow or (gap >= DEGENERATE_BELOW if single else not (np.asarray(gap) < DEGENERATE_BELOW).any()):
+        return
+    bad = np.asarray(gap) < DEGENERATE_BELOW
+    hint = "pass allow_degenerate=True to get one optimal rotation"
+    if single:
+        raise DegenerateError(
+            f"the rotation is not determined by the data: {_degenerate_reason(P, Q, None)} "
+            f"(degeneracy g_H = {float(gap):.3g} < {DEGENERATE_BELOW:g}); {hint}", degeneracy=float(gap))
+    index = _first_index(bad)
+    idx = (index,) if isinstance(index, int) else index
+    raise DegenerateError(
+        f"the rotation is not determined by the data for {int(bad.sum())} of {bad.size} batch members; "
+        f"the first is member {index}: {_degenerate_reason(P, Q, idx)} "
+        f"(g_H = {float(np.asarray(gap)[idx]):.3g} < {DEGENERATE_BELOW:g}); {hint}",
+        degeneracy=np.asarray(gap), index=index)
+
+
+def _rotation_matrix(q, single, R=None):
+    if R is not None:
+        return R
+    if single:
+        return np.array(rotation_entries(*q)).reshape(3, 3)
+    return quaternion_to_matrix(np.stack(q, axis=-1))
+
+
+def _quaternion_array(q, single):
+    return np.array(q) if single else np.stack(q, axis=-1)
+
+
+class RotationEstimate:
+    """Result of :func:`estimate_rotation`.
+
+    Attributes
+    ----------
+    quaternion : (..., 4) ndarray
+        Hamilton ``(w, x, y, z)``, unit, ``w >= 0``.
+    matrix : (..., 3, 3) ndarray
+        The proper rotation ``R`` with ``target ≈ source @ R.T``.
+    degeneracy : float or (...) ndarray
+        g_H = (μ1 − μ2)/μ1 ∈ [0, 4/3] of Horn's matrix: scale-invariant; 0 means not determined.
+    iterations : int or (...) ndarray
+        Newton steps (0 for ``svd`` and ``horn``, which have none of their own).
+    method : str
+    """
+
+    __slots__ = ("quaternion", "_matrix", "degeneracy", "iterations", "method")
+
+    def __init__(self, quaternion, matrix, degeneracy, iterations, method):
+        self.quaternion = quaternion
+        self._matrix = matrix
+        self.degeneracy = degeneracy
+        self.iterations = iterations
+        self.method = method
+
+    @property
+    def matrix(self) -> np.ndarray:
+        if self._matrix is None:
+            self._matrix = quaternion_to_matrix(self.quaternion)
+        return self._matrix
+
+    @property
+    def determined(self):
+        """True where ``g_H >= 1e-10``: the rotation is unique."""
+        return np.asarray(self.degeneracy) >= DEGENERATE_BELOW if np.ndim(self.degeneracy) else self.degeneracy >= DEGENERATE_BELOW
+
+    @property
+    def well_determined(self):
+        """True where ``g_H >= 1e-4``: unique and well conditioned."""
+        g = self.degeneracy
+        return np.asarray(g) >= ILL_CONDITIONED_BELOW if np.ndim(g) else g >= ILL_CONDITIONED_BELOW
+
+    def __repr__(self) -> str:
+        return f"RotationEstimate(method={self.method!r}, quaternion={self.quaternion}, degeneracy={self.degeneracy})"
+
+
+def estimate_rotation(source, target, weights=None, *, method="rotor", allow_degenerate=False) -> RotationEstimate:
+    """The proper rotation minimising ``Σ w |target − R·source|²`` (weighted Wahba problem, no centring).
+
+    Parameters
+    ----------
+    source, target : (N, 3) or (..., N, 3) array_like
+        Corresponding vectors, row ``j`` of one with row ``j`` of the other; float32 is accepted and
+        computed in float64. Any leading batch shape.
+    weights : (N,) or (..., N) array_like, optional
+        Non-negative, not all zero; need not sum to 1.
+    method : {"rotor", "paper", "svd", "horn"}
+        ``"rotor"`` (default): the singularity-free rotor estimator. ``"paper"``: Algorithm 1 as
+        published (fails on the rotations with ``q_w − q_x + q_y − q_z = 0``). ``"svd"``: Kabsch with the
+        reflection fix. ``"horn"``: Horn's eigenvector by ``numpy.linalg.eigh``.
+    allow_degenerate : bool
+        If the rotation is not determined by the data (``g_H < 1e-10``), return one optimal rotation
+        instead of raising :class:`~rotorreg.DegenerateError`.
+
+    Returns
+    -------
+    RotationEstimate
+        ``.matrix`` (..., 3, 3) with ``target ≈ source @ matrix.T``, ``.quaternion`` (..., 4) as
+        ``(w, x, y, z)`` with ``w >= 0``, ``.degeneracy`` (g_H), ``.iterations``.
+
+    Raises
+    ------
+    InputError
+        (also a ``ValueError``) for bad shapes, N = 0, NaN/Inf, negative or all-zero weights.
+    DegenerateError
+        When ``g_H < 1e-10`` and ``allow_degenerate`` is false; in a batch, names the first member.
+
+    Notes
+    -----
+    With ``B = Σ w p qᵀ`` and ``S = Σ w(|p|² + |q|²)``, the paper's matrix is ``M = (S/2)I + N(B)``
+    (eq. 7.1, Algorithm 1 lines 6–9) and the optimal rotor is its top eigenvector (eq. 3.5). On
+    uncentred data with a large common offset ``B`` is nearly rank one and ``.degeneracy`` reports the
+    poor conditioning; use :func:`register` to centre.
+
+    References
+    ----------
+    M. C. Lopez Belon, "A Singularity-Free Rotation Estimator in Geometric Algebra", eqs. 3.5, 5.3, 7.1,
+    Algorithm 1; B. K. P. Horn, "Closed-form solution of absolute orientation using unit quaternions",
+    JOSA A 4(4), 1987.
+
+    Examples
+    --------
+    >>> import numpy as np, rotorreg
+    >>> p = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> q = p @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T     # 90° about z
+    >>> est = rotorreg.estimate_rotation(p, q)
+    >>> np.round(est.quaternion, 12).tolist()
+    [0.707106781187, 0.0, 0.0, 0.707106781187]
+    """
+    P, Q, w = _validate(source, target, weights)
+    if method not in METHODS:
+        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    single = P.ndim == 2
+    m = _moments(P, Q, w, centre=False)
+    q, _mu1, gap, its, R = _run_method(method, m, single)
+    _check_degeneracy(gap, allow_degenerate, P, Q, single)
+    iterations = int(its) if single else np.asarray(its, dtype=np.int64)
+    R = R if R is None or not single else R
+    return RotationEstimate(_quaternion_array(q, single), R, gap, iterations, method)
+
+
+class Registration(Transform):
+    """Result of :func:`register`: the transform ``T_target_source`` plus fit quality and diagnostics.
+
+    ``target ≈ scale · rotation · source + translation``. Besides the :class:`~rotorreg.Transform`
+    attributes (``rotation``, ``translation``, ``scale``, ``quaternion``, ``matrix``, ``apply``,
+    ``inverse``, ``compose``) it has ``degeneracy``, ``iterations``, ``method``, ``centroid_source``,
+    ``centroid_target``, ``n`` and, computed on first access only, ``residuals`` ((..., N) distances
+    ``|target − T(source)|``), ``rmse`` (weighted by the weights, if given) and ``rmse_before``
+    (the same for the identity transform).
+    """
+
+    def __init__(self, *args, **kwargs):  # pragma: no cover - built by register() only
+        raise TypeError("Registration objects are made by rotorreg.register()")
+
+    @classmethod
+    def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
+              centroid_source, centroid_target, source, target, weights):
+        self = object.__new__(cls)
+        self.rotation = rotation
+        self.translation = translation
+        self.scale = scale
+        self._quaternion = quaternion
+        self.degeneracy = degeneracy
+        self.iterations = iterations
+        self.method = method
+        self.centroid_source = centroid_source
+        self.centroid_target = centroid_target
+        self._source, self._target, self._weights = source, target, weights
+        self._residuals = None
+        return self
+
+    @property
+    def n(self) -> int:
+        return self._source.shape[-2]
+
+    @property
+    def well_determined(self):
+        g = self.degeneracy
+        return np.asarray(g) >= ILL_CONDITIONED_BELOW if np.ndim(g) else g >= ILL_CONDITIONED_BELOW
+
+    @property
+    def residuals(self) -> np.ndarray:
+        if self._residuals is None:
+            self._residuals = np.linalg.norm(self._target - self.apply(self._source), axis=-1)
+        return self._residuals
+
+    def _rms(self, r):
+        r2 = r * r
+        if self._weights is None:
+            v = r2.mean(axis=-1)
+        else:
+            v = (self._weights * r2).sum(axis=-1) / self._weights.sum(axis=-1)
+        v = np.sqrt(v)
+        return float(v) if v.ndim == 0 else v
+
+    @property
+    def rmse(self):
+        return self._rms(self.residuals)
+
+    @property
+    def rmse_before(self):
+        return self._rms(np.linalg.norm(self._target - self._source, axis=-1))
+
+    def to_dict(self) -> dict:
+        """:meth:`Transform.to_dict` plus centroids, metrics and diagnostics (single problems)."""
+        d = super().to_dict()
+        r = self.residuals
+        d["centroid_source"] = np.asarray(self.centroid_source).tolist()
+        d["centroid_target"] = np.asarray(self.centroid_target).tolist()
+        d["metrics"] = {
+            "n": int(self.n),
+            "rmse_before": self.rmse_before,
+            "rmse": self.rmse,
+            "max": float(r.max()),
+            "median": float(np.median(r)),
+        }
+        d["diagnostics"] = {
+            "degeneracy": float(self.degeneracy),
+            "well_determined": bool(self.well_determined),
+            "iterations": int(self.iterations),
+        }
+        d["method"] = self.method
+        return d
+
+
+def register(source, target, weights=None, *, scale=False, method="rotor", allow_degenerate=False) -> Registration:
+    """Rigid (or, with ``scale=True``, similarity) alignment of corresponding points.
+
+    Centres both sets at their weighted centroids ``p̄, q̄``, estimates the rotation of the centred sets
+    (see :func:`estimate_rotation`), optionally the Umeyama scale, and takes the translation from the
+    centroids: ``t = q̄ − s·R·p̄``, so that ``target ≈ s·R·source + t``.
+
+    Parameters
+    ----------
+    source, target : (N, 3) or (..., N, 3) array_like
+    weights : (N,) or (..., N) array_like, optional
+    scale : bool
+        Also estimate a uniform scale ``s = μ1 / Σ w|p − p̄|²`` (Umeyama 1991; ``μ1`` is the top
+        eigenvalue of Horn's matrix, i.e. ``λ1 − S/2`` of the paper's).
+    method, allow_degenerate
+        As in :func:`estimate_rotation`.
+
+    Returns
+    -------
+    Registration
+        ``.rotation`` (..., 3, 3), ``.translation`` (..., 3), ``.scale``, ``.matrix`` (..., 4, 4) as
+        ``T_target_source``, ``.quaternion``, ``.degeneracy``, ``.residuals``, ``.rmse``, ``.apply``,
+        ``.inverse()``, ``.to_dict()``. Residuals are computed only when asked for.
+
+    Examples
+    --------
+    >>> import numpy as np, rotorreg
+    >>> rng = np.random.default_rng(0)
+    >>> src = rng.normal(size=(100, 3))
+    >>> R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    >>> res = rotorreg.register(src, src @ R.T + [1.0, 2.0, 3.0])
+    >>> bool(np.allclose(res.matrix[:3, 3], [1, 2, 3])), res.rmse < 1e-12
+    (True, True)
+    """
+    P, Q, w = _validate(source, target, weights)
+    if method not in METHODS:
+        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    single = P.ndim == 2
+    m = _moments(P, Q, w, centre=True)
+    q, mu1, gap, its, R = _run_method(method, m, single)
+    _check_degeneracy(gap, allow_degenerate, P, Q, single)
+    R = _rotation_matrix(q, single, R)
+    if scale:
+        spp = np.asarray(m.spp, dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(spp > 0, np.asarray(mu1) / np.where(spp > 0, spp, 1.0), 1.0)
+        s = np.ldexp(s, m.exp_q - m.exp_p)
+        s = float(s) if single else s
+    else:
+        s = 1.0
+    cp, cq = m.cp, m.cq
+    if single:
+        t = cq - s * (R @ cp)
+        iterations = int(its)
+    else:
+        t = cq - np.asarray(s)[..., None] * np.einsum("...ij,...j->...i", R, cp)
+        iterations = np.asarray(its, dtype=np.int64)
+    return Registration._make(
+        R, t, s, _quaternion_array(q, single),
+        degeneracy=gap, iterations=iterations, method=method,
+        centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w,
+    )
