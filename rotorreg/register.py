@@ -33,7 +33,8 @@ DEGENERATE_BELOW = 1e-10
 #: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
 ILL_CONDITIONED_BELOW = 1e-4
 
-_SMALL_N = 512          # up to here one (N, 6) Gram product is fastest
+_SMALL_N = 512          # up to here one (N, 7) Gram product is fastest
+_CHUNK = 16384          # rows per chunk in the large-N pass (two 384 KiB buffers)
 _HUGE = 2.0**900        # sums of squares outside [_TINY, _HUGE] are recomputed on rescaled data
 _TINY = 2.0**-900
 
@@ -152,42 +153,48 @@ def _moments_single(P, Q, w, centre):
         if sums is not None:
             m.cp, m.cq = np.array(sums[:3]), np.array(sums[3:])
         return m
-    # Large N: column-wise BLAS (gemv/dot) passes; numpy's (N, 3) broadcasting is slow here.
-    if w is None:
-        m.total = float(n)
-        ones = np.ones(n)
-    else:
-        m.total = float(w.sum())
-        ones = w
-    cols = []
-    cents = []
-    for A in (P, Q):
-        if centre:
-            c = (ones @ A) / m.total
-            At = np.empty((3, n))
-            for k in range(3):
-                np.subtract(A[:, k], c[k], out=At[k])
-            r = (At @ ones) / m.total          # residual mean: refines the centroid to full precision
-            cents.append((c + r, r))
+    # Large N: one pass over cache-sized chunks of the flat (3N,) arrays, shifted by a provisional centre
+    # (the mean of a strided sample) into reused buffers, with strided BLAS dot products. Fresh (N, 3)
+    # temporaries (page faults), (N, 3) broadcasting and small-by-long gemm are several times slower.
+    m.total = float(n) if w is None else float(w.sum())
+    step = max(1, n // 1024)
+    c0 = P[::step].mean(axis=0) if centre else np.zeros(3)
+    d0 = Q[::step].mean(axis=0) if centre else np.zeros(3)
+    Pf, Qf = P.reshape(-1), Q.reshape(-1)
+    size = min(n, _CHUNK)
+    tp, tq = np.tile(c0, size), np.tile(d0, size)
+    x_buf, y_buf = np.empty(3 * size), np.empty(3 * size)
+    acc = np.zeros(9)
+    spp = sqq = 0.0
+    sum_p, sum_q = np.zeros(3), np.zeros(3)
+    for s in range(0, n, size):
+        e = min(n, s + size)
+        k = 3 * (e - s)
+        x, y = x_buf[:k], y_buf[:k]
+        np.subtract(Pf[3 * s:3 * e], tp[:k], out=x)
+        np.subtract(Qf[3 * s:3 * e], tq[:k], out=y)
+        if w is None:
+            wy = y
+            sp_, sqq_ = np.dot(x, x), np.dot(y, y)
+            sum_p += [x[i::3].sum() for i in range(3)]
+            sum_q += [y[i::3].sum() for i in range(3)]
         else:
-            At = A.T
-            cents.append((None, np.zeros(3)))
-        cols.append(At)
-    Pt, Qt = cols
-    (cp, rp), (cq, rq) = cents
-    Qw = Qt if w is None else Qt * w
-    B = np.stack([Pt @ Qw[k] for k in range(3)], axis=1)   # B[i, k] = Σ w p_i q_k
-    B -= m.total * np.outer(rp, rq)
-    if w is None:
-        spp = float(np.vdot(Pt, Pt)) if centre else float(np.vdot(P, P))
-        sqq = float(np.vdot(Qt, Qt)) if centre else float(np.vdot(Q, Q))
-    else:
-        spp = float(np.einsum("kn,kn,n->", Pt, Pt, w))
-        sqq = float(np.einsum("kn,kn,n->", Qt, Qt, w))
-    m.spp = spp - m.total * float(rp @ rp)
-    m.sqq = sqq - m.total * float(rq @ rq)
-    m.b = tuple(B.ravel().tolist())
-    m.cp, m.cq = cp, cq
+            wc = w[s:e]
+            wy = y * np.repeat(wc, 3)
+            sp_, sqq_ = np.dot(x * np.repeat(wc, 3), x), np.dot(wy, y)
+            sum_p += wc @ x.reshape(-1, 3)
+            sum_q += wc @ y.reshape(-1, 3)
+        spp += sp_
+        sqq += sqq_
+        acc += [np.dot(x[i::3], wy[j::3]) for i in range(3) for j in range(3)]   # B[i, j] = Σ w p_i q_j
+    if centre:
+        rp, rq = sum_p / m.total, sum_q / m.total       # exact centroid = provisional centre + residual mean
+        acc -= m.total * np.outer(rp, rq).ravel()
+        spp -= m.total * float(rp @ rp)
+        sqq -= m.total * float(rq @ rq)
+        m.cp, m.cq = c0 + rp, d0 + rq
+    m.b = tuple(acc.tolist())
+    m.spp, m.sqq = float(spp), float(sqq)
     return m
 
 
