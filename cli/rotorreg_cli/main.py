@@ -1,5 +1,194 @@
+"""The ``rotorreg`` command: click commands that parse, call one library function, and report.
+
+Only click is imported at start-up; numpy, rotorreg and the heavy libraries load inside the commands,
+so ``rotorreg --help`` is instant. Errors become one line on stderr and an exit code, here and only here.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
 import click
 
-@click.group()
-def main():
-    """rotorreg (placeholder)."""
+# Kept in step with rotorreg.METHODS (a test checks); spelled out so --help needs no numpy.
+METHODS = ("rotor", "paper", "svd", "horn")
+
+EXIT_CODES = """\b
+Exit codes:
+  0  success
+  1  input or data error (missing, unreadable or invalid file, NaN, bad weights...)
+  2  usage error (bad option, output folder missing, output path equal to an input)
+  3  the rotation is not determined by the data (collinear points, N <= 2, ...)
+     unless --allow-degenerate
+"""
+
+
+def _debug_requested(argv) -> bool:
+    return "--debug" in argv or os.environ.get("ROTORREG_DEBUG", "") not in ("", "0")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+             epilog=EXIT_CODES)
+@click.version_option(package_name="rotorreg", prog_name="rotorreg", message="%(prog)s %(version)s")
+@click.option("--debug", is_flag=True, help="Show the full traceback on errors.")
+def cli(debug):
+    """Rigidly align two scans whose points correspond, with the rotor estimator.
+
+    \b
+    rotorreg align SOURCE TARGET -o transform.json --rerun alignment.rrd
+    rotorreg demo                 # synthesise a pair, align it, show the result
+    """
+
+
+@cli.command(epilog=EXIT_CODES)
+@click.argument("source", type=click.Path(dir_okay=False, path_type=str))
+@click.argument("target", type=click.Path(dir_okay=False, path_type=str))
+@click.option("-o", "--output", type=click.Path(dir_okay=False), help="Write the transform and metrics as JSON.")
+@click.option("--json", "as_json", is_flag=True, help="Print the JSON object to stdout (and nothing else there).")
+@click.option("--matrix-out", type=click.Path(dir_okay=False),
+              help="Write the 4x4 matrix as text (4 lines of 4 numbers, %.17g).")
+@click.option("--aligned", type=click.Path(dir_okay=False),
+              help="Write the source geometry mapped into the target frame (format by extension).")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
+              help="Log source, target, aligned source and correspondences to a Rerun .rrd file.")
+@click.option("-c", "--correspondences", type=click.Path(dir_okay=False),
+              help="Pairs 'source_index target_index [weight]' (0-based; text or .npy). "
+                   "Default: pair by index.")
+@click.option("-w", "--weights", type=click.Path(dir_okay=False), help="One non-negative weight per pair.")
+@click.option("--scale", is_flag=True, help="Also estimate a uniform scale (similarity transform).")
+@click.option("--method", type=click.Choice(METHODS), default="rotor", show_default=True,
+              help="Rotation estimator: rotor (singularity-free), paper (Algorithm 1 as published), svd, horn.")
+@click.option("--invert", is_flag=True, help="Write T_source_target (maps target into source) instead.")
+@click.option("--drop-invalid", is_flag=True, help="Drop pairs with NaN or Inf coordinates (and report how many).")
+@click.option("--allow-degenerate", is_flag=True,
+              help="When the rotation is not determined by the data, return one optimal rotation (exit 0).")
+def align(source, target, output, as_json, matrix_out, aligned, rerun_path, correspondences, weights,
+          scale, method, invert, drop_invalid, allow_degenerate):
+    """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
+
+    Points pair by index (same vertex order and count) unless --correspondences is given.
+    Meshes contribute their vertices; faces are kept for --aligned and --rerun.
+    """
+    from .align import align_files, format_summary
+
+    report = align_files(
+        source,
+        target,
+        output=output,
+        matrix_out=matrix_out,
+        aligned=aligned,
+        rerun=rerun_path,
+        correspondences=correspondences,
+        weights=weights,
+        scale=scale,
+        method=method,
+        invert=invert,
+        drop_invalid=drop_invalid,
+        allow_degenerate=allow_degenerate,
+    )
+    for line in report.warnings:
+        click.echo(f"rotorreg: warning: {line}", err=True)
+    if as_json:
+        import json
+
+        click.echo(json.dumps(report.data, indent=2))
+    else:
+        click.echo(format_summary(report))
+
+
+@cli.command()
+@click.argument("outdir", type=click.Path(file_okay=False))
+@click.option("--shape", default="torus", show_default=True, help="Shape to sample (see rotorreg_synth.SHAPES).")
+@click.option("-n", "--points", "n", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Number of points (meshes: about this many vertices).")
+@click.option("--rotation", default="random", show_default=True,
+              help="random, identity, half-turn, singular (the paper's failing family) or singular-near.")
+@click.option("--angle", "angle_deg", type=float, help="Rotation angle in degrees (with --axis).")
+@click.option("--axis", nargs=3, type=float, help="Rotation axis x y z (with --angle).")
+@click.option("--translation", nargs=3, type=float, help="Translation x y z (default: random).")
+@click.option("--scale", type=float, default=1.0, show_default=True, help="Uniform scale of the target.")
+@click.option("--noise", type=float, default=0.0, show_default=True,
+              help="Gaussian noise sigma, relative to the scan's RMS radius.")
+@click.option("--outliers", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Fraction of target points replaced by random points.")
+@click.option("--shuffle", is_flag=True, help="Shuffle the target order and write correspondences.txt.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--format", "fmt", default="ply", show_default=True, help="File format of the scans (suffix).")
+def synth(outdir, shape, n, rotation, angle_deg, axis, translation, scale, noise, outliers, shuffle, seed, fmt):
+    """Write a synthetic scan pair with known ground truth (truth.json) to OUTDIR."""
+    from .synth import synth_command
+
+    click.echo(synth_command(outdir, shape=shape, n=n, rotation=rotation, angle_deg=angle_deg,
+                             axis=axis or None, translation=translation or None, scale=scale, noise=noise,
+                             outliers=outliers, shuffle=shuffle, seed=seed, fmt=fmt))
+
+
+@cli.command()
+@click.argument("outdir", required=False, default="rotorreg-demo", type=click.Path(file_okay=False))
+def demo(outdir):
+    """Synthesise a scan pair, align it, write the transform and a Rerun recording to OUTDIR.
+
+    Prints the recovered transform next to the true one and where the files are.
+    """
+    from .synth import demo_command
+
+    click.echo(demo_command(outdir))
+
+
+@cli.command()
+@click.option("--quick", is_flag=True, help="Fewer sizes and repetitions (a smoke run, not for the README).")
+@click.option("--only", type=click.Choice(["register", "batch", "cli", "all"]), default="all",
+              show_default=True, help="Which table to measure.")
+def bench(quick, only):
+    """Measure rotorreg against its peers in one run and print times and ratios."""
+    from .bench import run_benchmarks
+
+    run_benchmarks(quick=quick, only=only, echo=click.echo)
+
+
+def main(argv=None) -> int:
+    """Console entry point: run the command and map every error to one stderr line and an exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = _debug_requested(argv)
+    try:
+        cli.main(args=argv, prog_name="rotorreg", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.exceptions.Abort:
+        click.echo("rotorreg: error: aborted", err=True)
+        return 130
+    except click.ClickException as exc:      # usage errors (exit 2) raised by click itself
+        if debug:
+            raise
+        hint = ""
+        ctx = getattr(exc, "ctx", None)
+        if ctx is not None:
+            hint = f" (see '{ctx.command_path} --help')"
+        click.echo(f"rotorreg: error: {_one_line(exc.format_message())}{hint}", err=True)
+        return exc.exit_code
+    except Exception as exc:  # noqa: BLE001 - the one boundary that turns errors into exit codes
+        from rotorreg.errors import RotorregError
+
+        if debug:
+            raise
+        if isinstance(exc, RotorregError):
+            click.echo(f"rotorreg: error: {_one_line(exc)}", err=True)
+            return exc.exit_code
+        if isinstance(exc, (KeyboardInterrupt,)):
+            return 130
+        click.echo(f"rotorreg: error: internal error: {type(exc).__name__}: {_one_line(exc)} "
+                   f"(run with --debug for the traceback)", err=True)
+        return 1
+    except KeyboardInterrupt:
+        click.echo("rotorreg: error: interrupted", err=True)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,230 @@
+"""The ``align`` pipeline: files in, transform and outputs out (shared by ``align``, ``demo`` and ``batch``).
+
+Load both files → pair the points (by index or a correspondence file) → check for NaN/Inf →
+``rotorreg.register`` → write every requested output, all or none, each atomically.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import rotorreg
+from rotorreg import io
+from rotorreg.errors import InputError, UsageError
+from rotorreg.register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW
+
+
+@dataclass
+class AlignReport:
+    """What an alignment produced: the JSON-ready ``data``, the result, the outputs and any warnings."""
+
+    data: dict
+    result: rotorreg.Registration
+    transform: rotorreg.Transform
+    written: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+
+def _same_file(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_outputs(inputs: dict, outputs: dict) -> None:
+    """Fail fast (exit 2) on outputs that cannot be written or would overwrite an input.
+
+    ``inputs`` and ``outputs`` map option names (e.g. ``"SOURCE"``, ``"--output"``) to paths or None.
+    """
+    seen = {}
+    for opt, path in outputs.items():
+        if path is None:
+            continue
+        folder = Path(path).resolve().parent
+        if not folder.is_dir():
+            raise UsageError(f"{opt} {path}: the folder {str(Path(path).parent) or '.'!r} does not exist")
+        if Path(path).is_dir():
+            raise UsageError(f"{opt} {path}: is a directory, expected a file path")
+        for in_opt, in_path in inputs.items():
+            if in_path is not None and _same_file(path, in_path):
+                raise UsageError(f"{opt} {path}: is the {in_opt} input file; rotorreg never writes over an input")
+        real = os.path.realpath(path)
+        if real in seen:
+            raise UsageError(f"{opt} and {seen[real]} both name {path}; give each output its own file")
+        seen[real] = opt
+    aligned = outputs.get("--aligned")
+    if aligned is not None and Path(aligned).suffix.lower() not in io.SAVE_SUFFIXES:
+        raise UsageError(f"--aligned {aligned}: unsupported format {Path(aligned).suffix!r}, "
+                         f"expected one of {', '.join(io.SAVE_SUFFIXES)}")
+    rrd = outputs.get("--rerun")
+    if rrd is not None and Path(rrd).suffix.lower() != ".rrd":
+        raise UsageError(f"--rerun {rrd}: expected a .rrd file name, got suffix {Path(rrd).suffix!r}")
+
+
+def _nonfinite_rows(a: np.ndarray) -> np.ndarray:
+    return ~np.isfinite(a).all(axis=1)
+
+
+def pair_points(src: io.Geometry, tgt: io.Geometry, *, correspondences=None, weights=None,
+                drop_invalid=False):
+    """Corresponding ``(P, Q, w, info)`` from two loaded geometries.
+
+    Points pair by index unless a correspondence file is given. Pairs with NaN/Inf coordinates are an
+    error naming the file, the first bad index and how many, or are dropped with ``drop_invalid``.
+    ``info`` says what was done (``pairs``, ``dropped``, ``identity`` pairing).
+    """
+    ns, nt = len(src.points), len(tgt.points)
+    w = None
+    if correspondences is not None:
+        si, ti, w = io.load_correspondences(correspondences, ns, nt)
+        P, Q = src.points[si], tgt.points[ti]
+        identity = False
+    else:
+        if ns != nt:
+            raise InputError(f"{src.path} has {ns} points and {tgt.path} has {nt}: without --correspondences "
+                             f"points pair by index, so the counts must be equal")
+        si = ti = None
+        P, Q = src.points, tgt.points
+        identity = True
+    if weights is not None:
+        if w is not None:
+            raise UsageError("weights given twice: in the correspondence file's third column and with --weights")
+        w = io.load_weights(weights, len(P))
+    bad_p, bad_q = _nonfinite_rows(P), _nonfinite_rows(Q)
+    bad = bad_p | bad_q
+    dropped = int(bad.sum())
+    if dropped:
+        if not drop_invalid:
+            for g, b, idx in ((src, bad_p, si), (tgt, bad_q, ti)):
+                if b.any():
+                    first = int(np.argmax(b))
+                    point_index = first if idx is None else int(idx[first])
+                    raise InputError(f"{g.path}: {int(b.sum())} of the paired points have NaN or Inf coordinates "
+                                     f"(the first is point {point_index}); use --drop-invalid to drop those pairs")
+        keep = ~bad
+        P, Q = P[keep], Q[keep]
+        w = None if w is None else w[keep]
+        identity = False
+        if len(P) == 0:
+            raise InputError(f"every pair has NaN or Inf coordinates ({dropped} dropped), nothing left to align")
+    return P, Q, w, {"pairs": len(P), "dropped": dropped, "identity": identity}
+
+
+def _write_matrix(path, matrix) -> None:
+    with open(path, "w", encoding="ascii") as fh:
+        for row in np.asarray(matrix):
+            fh.write(" ".join("%.17g" % v for v in row) + "\n")
+
+
+def format_summary(report: AlignReport) -> str:
+    """The human summary printed by ``rotorreg align``."""
+    d = report.data
+    T = report.transform
+    axis, angle = T.axis_angle
+    m = d["metrics"]
+    lines = [
+        f"rotorreg {d['rotorreg_version']}: {d['method']} method, {m['n']} pairs"
+        + (f" ({m['dropped']} dropped)" if m.get("dropped") else ""),
+        f"  direction    {d['direction']}",
+        f"  rotation     {math.degrees(float(angle)):.9g} deg about [{', '.join('%.9g' % v for v in axis)}]",
+        f"  quaternion   w x y z = [{', '.join('%.12g' % v for v in T.quaternion)}]",
+        f"  translation  [{', '.join('%.12g' % v for v in T.translation)}]",
+    ]
+    if d["scale"] != 1.0 or report.result.scale != 1.0:
+        lines.append(f"  scale        {d['scale']:.12g}")
+    lines += [
+        f"  rmse         before {m['rmse_before']:.6g}  after {m['rmse']:.6g}  (max {m['max']:.6g}, "
+        f"median {m['median']:.6g})",
+        f"  degeneracy   g_H = {d['diagnostics']['degeneracy']:.4g} "
+        + ("(well determined)" if d["diagnostics"]["well_determined"] else "(ILL-DETERMINED)"),
+    ]
+    for w in report.warnings:
+        lines.append(f"  warning      {w}")
+    if report.written:
+        lines.append("  wrote        " + ", ".join(report.written))
+    return "\n".join(lines)
+
+
+def align_files(source, target, *, output=None, matrix_out=None, aligned=None, rerun=None,
+                correspondences=None, weights=None, scale=False, method="rotor", invert=False,
+                drop_invalid=False, allow_degenerate=False) -> AlignReport:
+    """Align the scan in ``source`` onto ``target`` and write the requested outputs.
+
+    Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
+    on any error no output is created and existing files are untouched.
+    """
+    inputs = {"SOURCE": source, "TARGET": target, "--correspondences": correspondences, "--weights": weights}
+    outputs = {"--output": output, "--matrix-out": matrix_out, "--aligned": aligned, "--rerun": rerun}
+    check_outputs(inputs, outputs)
+
+    src = io.load(source)
+    tgt = io.load(target)
+    P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
+                                drop_invalid=drop_invalid)
+    res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate)
+
+    warnings = []
+    if info["dropped"]:
+        warnings.append(f"dropped {info['dropped']} pair(s) with NaN or Inf coordinates")
+    if res.degeneracy < DEGENERATE_BELOW:
+        warnings.append(f"the rotation is not determined by the data (g_H = {res.degeneracy:.3g}); "
+                        "one optimal rotation was returned (--allow-degenerate)")
+    elif res.degeneracy < ILL_CONDITIONED_BELOW:
+        warnings.append(f"the rotation is ill-determined (g_H = {res.degeneracy:.3g} < {ILL_CONDITIONED_BELOW:g}): "
+                        "nearly collinear or symmetric points; expect an error of about 2e-16/g_H rad or more")
+
+    T = res.inverse() if invert else res
+    data = res.to_dict()
+    if invert:
+        data.update(T.to_dict())     # matrix, rotation, translation, scale of T_source_target
+    data["direction"] = "T_source_target (maps target into source)" if invert else \
+        "T_target_source (maps source into target)"
+    data["metrics"]["dropped"] = info["dropped"]
+    data["source"] = {"path": str(source), "points": int(len(src.points)), "format": src.format}
+    data["target"] = {"path": str(target), "points": int(len(tgt.points)), "format": tgt.format}
+    data["correspondences"] = None if correspondences is None else str(correspondences)
+    data["weights"] = None if weights is None else str(weights)
+    data["rotorreg_version"] = rotorreg.__version__
+
+    report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
+    write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
+                  rerun=rerun)
+    return report
+
+
+def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun) -> None:
+    """Write all outputs or none: each to a temporary file first, renamed only when all succeeded."""
+    import json
+
+    res = report.result
+    with ExitStack() as stack:
+        if output is not None:
+            tmp = stack.enter_context(io.atomic_output(output))
+            with open(tmp, "w", encoding="utf-8") as fh:
+                json.dump(report.data, fh, indent=2)
+                fh.write("\n")
+        if matrix_out is not None:
+            tmp = stack.enter_context(io.atomic_output(matrix_out))
+            _write_matrix(tmp, report.transform.matrix)
+        if aligned is not None:
+            tmp = stack.enter_context(io.atomic_output(aligned))
+            io.save(tmp, res.apply(src.points), src.faces)
+        if rerun is not None:
+            from rotorreg.recording import log_alignment, open_recording
+
+            tmp = stack.enter_context(io.atomic_output(rerun))
+            faces_ok = info["identity"]
+            summary = format_summary(report)
+            with open_recording(str(tmp)) as rec:
+                log_alignment(rec, P, Q, res, residuals=None,
+                              source_faces=src.faces if faces_ok else None,
+                              target_faces=tgt.faces if faces_ok else None,
+                              summary="```\n" + summary + "\n```")
+    report.written = [p for p in (output, matrix_out, aligned, rerun) if p is not None]

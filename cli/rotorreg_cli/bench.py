@@ -1,0 +1,261 @@
+"""``rotorreg bench``: rotorreg against its peers, measured side by side in one run.
+
+Times are the best of several repeats (the minimum is the least noisy estimate on a shared machine);
+ratios are rotorreg's time over the peer's, so < 1 means rotorreg is faster. Nothing here asserts.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+import rotorreg
+
+
+def _best(fn, target_seconds=0.4, repeat=5, max_number=100_000):
+    """Best time per call in seconds: calibrate the loop count, then take the minimum of ``repeat`` runs."""
+    t0 = time.perf_counter()
+    fn()
+    one = max(time.perf_counter() - t0, 1e-7)
+    number = int(min(max_number, max(1, target_seconds / repeat / one)))
+    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
+
+
+def _fmt_time(s):
+    if s is None:
+        return "n/a"
+    if s < 1e-3:
+        return f"{s * 1e6:.2f} us"
+    if s < 1:
+        return f"{s * 1e3:.2f} ms"
+    return f"{s:.2f} s"
+
+
+def _ratio(a, b):
+    return "n/a" if a is None or b is None else f"{a / b:.3f}"
+
+
+def _open3d():
+    try:
+        import open3d as o3d
+    except Exception:  # noqa: BLE001 - report, don't fail
+        return None
+    return o3d
+
+
+def _random_pair(n, rng):
+    from scipy.spatial.transform import Rotation
+
+    P = rng.standard_normal((n, 3))
+    R = Rotation.random(random_state=rng).as_matrix()
+    Q = P @ R.T + np.array([0.3, -1.2, 2.0]) + 1e-3 * rng.standard_normal((n, 3))
+    return P, Q
+
+
+def _kabsch(P, Q):
+    """numpy SVD-Kabsch with centring and the reflection fix (a peer a user would write)."""
+    cp, cq = P.mean(0), Q.mean(0)
+    H = (P - cp).T @ (Q - cq)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cq - R @ cp
+
+
+def bench_register(echo, quick=False):
+    """Targets (issue 2): N=10, 1000 ≤ 1.0× Open3D; 1e5, 1e6 ≤ 0.5× Open3D; all ≤ 0.25× SciPy;
+    1e6 ≤ 2× one ``source.T @ target``."""
+    from scipy.spatial.transform import Rotation
+
+    o3d = _open3d()
+    rng = np.random.default_rng(0)
+    sizes = [10, 1000, 100_000] if quick else [10, 1000, 100_000, 1_000_000]
+    echo("register(source, target) on random data, noise 1e-3 (best of 5; ratio = rotorreg / peer)")
+    header = (f"{'N':>9} {'rotorreg':>11} {'open3d':>11} {'scipy':>11} {'np-kabsch':>11} {'P.T@Q':>11} "
+              f"{'/open3d':>8} {'/scipy':>8} {'/kabsch':>8} {'/P.T@Q':>8}")
+    echo(header)
+    rows = []
+    for n in sizes:
+        P, Q = _random_pair(n, rng)
+        t_ours = _best(lambda: rotorreg.register(P, Q))
+        t_o3d = None
+        if o3d is not None:
+            est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
+            idx = np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1)
+
+            def run_o3d():
+                a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+                b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
+                return est.compute_transformation(a, b, o3d.utility.Vector2iVector(idx))
+
+            t_o3d = _best(run_o3d)
+        Pc, Qc = P - P.mean(0), Q - Q.mean(0)
+        t_scipy = _best(lambda: Rotation.align_vectors(Qc, Pc))
+        t_kabsch = _best(lambda: _kabsch(P, Q))
+        t_floor = _best(lambda: P.T @ Q)
+        rows.append((n, t_ours, t_o3d, t_scipy, t_kabsch, t_floor))
+        echo(f"{n:>9} {_fmt_time(t_ours):>11} {_fmt_time(t_o3d):>11} {_fmt_time(t_scipy):>11} "
+             f"{_fmt_time(t_kabsch):>11} {_fmt_time(t_floor):>11} {_ratio(t_ours, t_o3d):>8} "
+             f"{_ratio(t_ours, t_scipy):>8} {_ratio(t_ours, t_kabsch):>8} {_ratio(t_ours, t_floor):>8}")
+    echo("")
+    echo("estimate_rotation by method on the same data (us per call at N=10 / ms at N=1e5):")
+    P10, Q10 = _random_pair(10, rng)
+    P5, Q5 = _random_pair(100_000, rng)
+    for method in rotorreg.METHODS:
+        a = _best(lambda: rotorreg.estimate_rotation(P10, Q10, method=method))
+        b = _best(lambda: rotorreg.estimate_rotation(P5, Q5, method=method))
+        echo(f"  {method:<6} {a * 1e6:8.2f} us {b * 1e3:8.3f} ms")
+    echo("")
+    return rows
+
+
+def bench_batch(echo, quick=False):
+    """Targets (issue 2): B = 100,000 problems of N = 10: ≤ 0.5× batched numpy SVD-Kabsch per problem,
+    ≥ 10× faster per problem than a Python loop over Open3D."""
+    o3d = _open3d()
+    rng = np.random.default_rng(1)
+    B = 20_000 if quick else 100_000
+    n = 10
+    P = rng.standard_normal((B, n, 3))
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(B, random_state=rng).as_matrix()
+    Q = np.einsum("bij,bnj->bni", R, P) + 1e-3 * rng.standard_normal((B, n, 3))
+
+    def batched_kabsch():
+        H = np.swapaxes(P, -1, -2) @ Q
+        U, _, Vt = np.linalg.svd(H)
+        d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
+        V = np.swapaxes(Vt, -1, -2).copy()
+        V[..., :, 2] *= d[..., None]
+        return V @ np.swapaxes(U, -1, -2)
+
+    t_ours = _best(lambda: rotorreg.estimate_rotation(P, Q), repeat=3, target_seconds=1.0) / B
+    t_svd = _best(batched_kabsch, repeat=3, target_seconds=1.0) / B
+    t_o3d = None
+    if o3d is not None:
+        est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
+        idx = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
+        k = 2000
+
+        def loop_o3d():
+            for i in range(k):
+                a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[i]))
+                b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q[i]))
+                est.compute_transformation(a, b, idx)
+
+        t_o3d = _best(loop_o3d, repeat=3) / k
+    echo(f"batched estimate_rotation: B = {B} problems of N = {n} (time per problem)")
+    echo(f"  rotorreg batched       {_fmt_time(t_ours):>11}")
+    echo(f"  numpy batched Kabsch   {_fmt_time(t_svd):>11}   ratio rotorreg/kabsch = {_ratio(t_ours, t_svd)}")
+    echo(f"  open3d Python loop     {_fmt_time(t_o3d):>11}   speed-up of rotorreg = "
+         f"{'n/a' if t_o3d is None else f'{t_o3d / t_ours:.1f}x'}")
+    echo("")
+    return t_ours, t_svd, t_o3d
+
+
+def _run_child(args, env=None):
+    """Run a command; return (wall seconds, peak RSS in MiB, completed returncode)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace")
+    proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(map(str, args))} failed ({proc.returncode}): {err.strip()}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def _best_child(args, repeat=5):
+    runs = [_run_child(args) for _ in range(repeat)]
+    return min(r[0] for r in runs), max(r[1] for r in runs)
+
+
+_NUMPY_READER = r"""
+import sys, numpy as np
+def read(path):
+    with open(path, 'rb') as f:
+        head = b''
+        while not head.endswith(b'end_header\n'):
+            head += f.readline()
+        n = int([l for l in head.split(b'\n') if l.startswith(b'element vertex')][0].split()[2])
+        return np.fromfile(f, dtype='<f8', count=3 * n).reshape(n, 3)
+a = read(sys.argv[1]); b = read(sys.argv[2])
+print(a.shape, b.shape)
+"""
+
+
+def bench_cli(echo, quick=False):
+    """Targets (issue 3): ``rotorreg --help`` ≤ 1.5× ``python -c "import click"``; ``align`` on two 1e6-point
+    float64 PLY files ≤ 2× a minimal numpy reader script, peak memory ≤ (python + numpy + click) + 5× the
+    two coordinate arrays; with ``--rerun``: extra time and file size per million points."""
+    exe = str(Path(sys.executable).with_name("rotorreg"))
+    py = sys.executable
+    t_help, _ = _best_child([exe, "--help"], repeat=7)
+    t_click, _ = _best_child([py, "-c", "import click"], repeat=7)
+    echo("command line start-up (best of 7, wall time)")
+    echo(f"  rotorreg --help          {_fmt_time(t_help):>11}")
+    echo(f"  python -c 'import click' {_fmt_time(t_click):>11}   ratio = {t_help / t_click:.3f} (target <= 1.5)")
+    echo("")
+    import rotorreg_synth  # noqa: F401 - the generator is part of the distribution
+
+    from rotorreg import io
+
+    n = 200_000 if quick else 1_000_000
+    rng = np.random.default_rng(2)
+    P, Q = _random_pair(n, rng)
+    with tempfile.TemporaryDirectory() as tmp:
+        a, b = os.path.join(tmp, "a.ply"), os.path.join(tmp, "b.ply")
+        io.save(a, P)
+        io.save(b, Q)
+        script = os.path.join(tmp, "reader.py")
+        Path(script).write_text(_NUMPY_READER)
+        out = os.path.join(tmp, "out.json")
+        t_align, rss_align = _best_child([exe, "align", a, b, "-o", out], repeat=3)
+        t_read, _ = _best_child([py, script, a, b], repeat=3)
+        _, rss_base = _best_child([py, "-c", "import numpy, click"], repeat=3)
+        arrays_mib = 2 * P.nbytes / 2**20
+        rrd = os.path.join(tmp, "out.rrd")
+        t_rerun, rss_rerun = _best_child([exe, "align", a, b, "-o", out, "--rerun", rrd], repeat=2)
+        size = os.path.getsize(rrd)
+    echo(f"rotorreg align on two {n}-point binary float64 PLY files (best of 3)")
+    echo(f"  rotorreg align           {_fmt_time(t_align):>11}   peak RSS {rss_align:7.1f} MiB")
+    echo(f"  numpy reader script      {_fmt_time(t_read):>11}   ratio = {t_align / t_read:.3f} (target <= 2)")
+    limit = rss_base + 5 * arrays_mib
+    echo(f"  memory: python+numpy+click {rss_base:.1f} MiB + 5 x {arrays_mib:.1f} MiB arrays = {limit:.1f} MiB limit;"
+         f" align used {rss_align:.1f} MiB ({'within' if rss_align <= limit else 'OVER'})")
+    per_m = 1e6 / n
+    echo(f"  with --rerun             {_fmt_time(t_rerun):>11}   extra {_fmt_time((t_rerun - t_align) * per_m)} and "
+         f"{size * per_m / 2**20:.1f} MiB of .rrd per million points; peak RSS {rss_rerun:.1f} MiB")
+    echo("")
+
+
+def run_benchmarks(quick=False, only="all", echo=print):
+    import platform
+
+    echo(f"rotorreg {rotorreg.__version__} benchmark - {platform.machine()}, {os.cpu_count()} cores, "
+         f"numpy {np.__version__}, python {platform.python_version()}")
+    try:
+        from threadpoolctl import threadpool_info
+
+        blas = [f"{i['internal_api']} {i.get('version')} ({i.get('architecture')}, {i['num_threads']} threads)"
+                for i in threadpool_info() if i.get("user_api") == "blas"]
+        echo(f"BLAS: {', '.join(blas) or 'unknown'}")
+    except Exception:  # noqa: BLE001
+        pass
+    echo("")
+    if only in ("register", "all"):
+        bench_register(echo, quick)
+    if only in ("batch", "all"):
+        bench_batch(echo, quick)
+    if only in ("cli", "all"):
+        bench_cli(echo, quick)
