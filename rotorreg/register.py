@@ -481,6 +481,8 @@ class Registration(Transform):
         self.centroid_target = centroid_target
         self._source, self._target, self._weights = source, target, weights
         self._residuals = None
+        self.inliers = None
+        self.robust = None
         return self
 
     @property
@@ -534,10 +536,13 @@ class Registration(Transform):
             "iterations": int(self.iterations),
         }
         d["method"] = self.method
+        if self.robust is not None:
+            d["robust"] = dict(self.robust)
         return d
 
 
-def register(source, target, weights=None, *, scale=False, method="rotor", allow_degenerate=False) -> Registration:
+def register(source, target, weights=None, *, scale=False, method="rotor", allow_degenerate=False,
+             robust=None, inlier_threshold=None) -> Registration:
     """Rigid (or, with ``scale=True``, similarity) alignment of corresponding points.
 
     Centres both sets at their weighted centroids ``p̄, q̄``, estimates the rotation of the centred sets
@@ -553,6 +558,13 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
         eigenvalue of Horn's matrix, i.e. ``λ1 − S/2`` of the paper's).
     method, allow_degenerate
         As in :func:`estimate_rotation`.
+    robust : {None, "huber", "cauchy", "tls"}
+        Iteratively reweighted least squares with this kernel, the rotor estimator as the weighted
+        inner solver (TLS by graduated non-convexity); see :mod:`rotorreg.robust`. The result then has
+        ``.inliers`` ((N,) bool) and ``.robust`` (kernel, threshold, iterations, inlier count), and its
+        ``rmse`` is weighted by the final robust weights. Single problems only.
+    inlier_threshold : float, optional
+        The kernel's threshold in the data's units (default: estimated from the residuals).
 
     Returns
     -------
@@ -574,6 +586,18 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
     P, Q, w = _validate(source, target, weights)
     if method not in METHODS:
         raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    if robust is not None:
+        from .robust import robust_register
+
+        res, inliers, threshold, iterations = robust_register(
+            P, Q, w, kernel=robust, inlier_threshold=inlier_threshold, scale=scale, method=method)
+        _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], Q[inliers], True)
+        res.inliers = inliers
+        res.robust = {"kernel": robust, "threshold": threshold, "iterations": int(iterations),
+                      "inliers": int(inliers.sum())}
+        return res
+    if inlier_threshold is not None:
+        raise InputError("`inlier_threshold` needs `robust` (one of 'huber', 'cauchy', 'tls')")
     single = P.ndim == 2
     m = _moments(P, Q, w, centre=True)
     q, mu1, gap, its, R = _run_method(method, m, single)
