@@ -216,6 +216,67 @@ class Transform:
             raise InputError("expected a transform object with a 'matrix' entry")
         return cls.from_matrix(d["matrix"])
 
+    # --- files --------------------------------------------------------------------------------
+    def save_json(self, path) -> None:
+        """Write :meth:`to_dict` as JSON, atomically."""
+        import json
+
+        from .io import atomic_output
+
+        with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(self.to_dict(), fh, indent=2)
+            fh.write("\n")
+
+    def save_txt(self, path) -> None:
+        """Write the 4×4 matrix as four lines of four ``%.17g`` numbers (``numpy.loadtxt`` and
+        CloudCompare's ``-APPLY_TRANS`` read it), atomically."""
+        from .io import atomic_output
+
+        with atomic_output(path) as tmp:
+            np.savetxt(tmp, self.matrix, fmt="%.17g")
+
+    @classmethod
+    def load(cls, path) -> "Transform":
+        """Read a transform from the JSON of ``rotorreg align`` (or :meth:`save_json`) or a 4×4 text matrix.
+
+        Raises :class:`~rotorreg.FileError` naming the file when it is neither.
+        """
+        import json
+        import os
+
+        from .errors import FileError
+
+        p = os.fspath(path)
+        try:
+            with open(p, "rb") as fh:
+                raw = fh.read()
+        except FileNotFoundError:
+            raise FileError(p, "file not found, expected a transform (JSON or a 4x4 text matrix)") from None
+        except OSError as exc:
+            raise FileError(p, f"cannot read: {exc.strerror or exc}") from exc
+        text = raw.decode("utf-8", errors="replace").strip()
+        try:
+            if text.startswith("{"):
+                try:
+                    d = json.loads(text)
+                except json.JSONDecodeError as exc:
+                    raise InputError(f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
+                return cls.from_dict(d)
+            rows = [line.replace(",", " ").split() for line in text.splitlines()
+                    if line.strip() and not line.lstrip().startswith("#")]
+            try:
+                M = np.array([[float(v) for v in r] for r in rows])
+            except ValueError:
+                raise InputError("expected a 4x4 matrix of numbers or a rotorreg JSON object") from None
+            if M.shape != (4, 4):
+                raise InputError(f"expected 4 lines of 4 numbers, found {len(rows)} line(s) "
+                                 f"of {sorted({len(r) for r in rows})} numbers")
+            return cls.from_matrix(M)
+        except FileError:
+            raise
+        except InputError as exc:
+            raise FileError(p, str(exc)) from None
+
     def __repr__(self) -> str:
         if self.rotation.ndim == 2:
             axis, angle = self.axis_angle

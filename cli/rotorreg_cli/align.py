@@ -97,6 +97,8 @@ def pair_points(src: io.Geometry, tgt: io.Geometry, *, correspondences=None, wei
         if w is not None:
             raise UsageError("weights given twice: in the correspondence file's third column and with --weights")
         w = io.load_weights(weights, len(P))
+    si_all = np.arange(len(P)) if si is None else si
+    ti_all = np.arange(len(P)) if ti is None else ti
     bad_p, bad_q = _nonfinite_rows(P), _nonfinite_rows(Q)
     bad = bad_p | bad_q
     dropped = int(bad.sum())
@@ -110,11 +112,13 @@ def pair_points(src: io.Geometry, tgt: io.Geometry, *, correspondences=None, wei
                                      f"(the first is point {point_index}); use --drop-invalid to drop those pairs")
         keep = ~bad
         P, Q = P[keep], Q[keep]
+        si_all, ti_all = si_all[keep], ti_all[keep]
         w = None if w is None else w[keep]
         identity = False
         if len(P) == 0:
             raise InputError(f"every pair has NaN or Inf coordinates ({dropped} dropped), nothing left to align")
-    return P, Q, w, {"pairs": len(P), "dropped": dropped, "identity": identity}
+    return P, Q, w, {"pairs": len(P), "dropped": dropped, "identity": identity,
+                     "pairs_index": np.stack([si_all, ti_all], axis=1)}
 
 
 def _write_matrix(path, matrix) -> None:
@@ -147,28 +151,38 @@ def format_summary(report: AlignReport) -> str:
     ]
     for w in report.warnings:
         lines.append(f"  warning      {w}")
+    rob = d.get("robust")
+    if rob:
+        lines.append(f"  robust       {rob['kernel']}: {rob['inliers']} of {m['n']} pairs are inliers "
+                     f"(threshold {rob['threshold']:.6g}, {rob['iterations']} iterations)")
     if report.written:
         lines.append("  wrote        " + ", ".join(report.written))
     return "\n".join(lines)
 
 
-def align_files(source, target, *, output=None, matrix_out=None, aligned=None, rerun=None,
+def align_files(source, target, *, output=None, matrix_out=None, aligned=None, rerun=None, inliers_out=None,
                 correspondences=None, weights=None, scale=False, method="rotor", invert=False,
-                drop_invalid=False, allow_degenerate=False) -> AlignReport:
+                drop_invalid=False, allow_degenerate=False, robust=None, inlier_threshold=None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
     on any error no output is created and existing files are untouched.
     """
     inputs = {"SOURCE": source, "TARGET": target, "--correspondences": correspondences, "--weights": weights}
-    outputs = {"--output": output, "--matrix-out": matrix_out, "--aligned": aligned, "--rerun": rerun}
+    outputs = {"--output": output, "--matrix-out": matrix_out, "--aligned": aligned, "--rerun": rerun,
+               "--inliers-out": inliers_out}
     check_outputs(inputs, outputs)
+    if inliers_out is not None and robust is None:
+        raise UsageError("--inliers-out needs --robust (huber, cauchy or tls)")
+    if inlier_threshold is not None and robust is None:
+        raise UsageError("--inlier-threshold needs --robust (huber, cauchy or tls)")
 
     src = io.load(source)
     tgt = io.load(target)
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
                                 drop_invalid=drop_invalid)
-    res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate)
+    res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
+                            robust=robust, inlier_threshold=inlier_threshold)
 
     warnings = []
     if info["dropped"]:
@@ -195,11 +209,11 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
 
     report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
-                  rerun=rerun)
+                  rerun=rerun, inliers_out=inliers_out)
     return report
 
 
-def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun) -> None:
+def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None) -> None:
     """Write all outputs or none: each to a temporary file first, renamed only when all succeeded."""
     import json
 
@@ -216,6 +230,12 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if aligned is not None:
             tmp = stack.enter_context(io.atomic_output(aligned))
             io.save(tmp, res.apply(src.points), src.faces)
+        if inliers_out is not None:
+            tmp = stack.enter_context(io.atomic_output(inliers_out))
+            with open(tmp, "w", encoding="ascii") as fh:
+                fh.write("source_index target_index inlier\n")
+                for (i, j), ok in zip(info["pairs_index"], res.inliers):
+                    fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
             from rotorreg.recording import log_alignment, open_recording
 
@@ -227,4 +247,19 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
                               summary="```\n" + summary + "\n```")
-    report.written = [p for p in (output, matrix_out, aligned, rerun) if p is not None]
+    report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
+
+
+def apply_file(transform, input_path, output, *, invert=False) -> str:
+    """``rotorreg apply``: map a geometry file by a saved transform; returns the line to print."""
+    check_outputs({"TRANSFORM": transform, "INPUT": input_path}, {"OUTPUT": output})
+    if Path(output).suffix.lower() not in io.SAVE_SUFFIXES:
+        raise UsageError(f"OUTPUT {output}: unsupported format {Path(output).suffix!r}, "
+                         f"expected one of {', '.join(io.SAVE_SUFFIXES)}")
+    T = rotorreg.Transform.load(transform)
+    if invert:
+        T = T.inverse()
+    geom = io.load(input_path)
+    io.save(output, T.apply(geom.points), geom.faces)
+    kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
+    return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {'the inverse of ' if invert else ''}{transform}"

@@ -13,6 +13,7 @@ import click
 
 # Kept in step with rotorreg.METHODS (a test checks); spelled out so --help needs no numpy.
 METHODS = ("rotor", "paper", "svd", "horn")
+ROBUST_KERNELS = ("huber", "cauchy", "tls")
 
 EXIT_CODES = """\b
 Exit codes:
@@ -67,8 +68,14 @@ def cli(debug):
 @click.option("--drop-invalid", is_flag=True, help="Drop pairs with NaN or Inf coordinates (and report how many).")
 @click.option("--allow-degenerate", is_flag=True,
               help="When the rotation is not determined by the data, return one optimal rotation (exit 0).")
+@click.option("--robust", type=click.Choice(ROBUST_KERNELS),
+              help="Outlier-robust IRLS with this kernel (tls: truncated least squares by graduated non-convexity).")
+@click.option("--inlier-threshold", type=click.FloatRange(min=0, min_open=True),
+              help="Residual above which a pair is an outlier, in the data's units (default: estimated).")
+@click.option("--inliers-out", type=click.Path(dir_okay=False),
+              help="With --robust: write 'source_index target_index inlier' per pair.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, correspondences, weights,
-          scale, method, invert, drop_invalid, allow_degenerate):
+          scale, method, invert, drop_invalid, allow_degenerate, robust, inlier_threshold, inliers_out):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -90,6 +97,9 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         invert=invert,
         drop_invalid=drop_invalid,
         allow_degenerate=allow_degenerate,
+        robust=robust,
+        inlier_threshold=inlier_threshold,
+        inliers_out=inliers_out,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)
@@ -99,6 +109,62 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         click.echo(json.dumps(report.data, indent=2))
     else:
         click.echo(format_summary(report))
+
+
+@cli.command(epilog=EXIT_CODES.replace("  0  success", "  0  every pair succeeded\n  1  at least one pair failed (see its error record)"))
+@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "results", required=True, type=click.Path(dir_okay=False),
+              help="Results file: one JSON object per pair (JSON Lines), written line by line.")
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
+              help="Parallel worker processes [default: the number of cores].")
+@click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
+@click.option("--method", type=click.Choice(METHODS), default="rotor", show_default=True, help="As for align.")
+@click.option("--scale", is_flag=True, help="As for align.")
+@click.option("--robust", type=click.Choice(ROBUST_KERNELS), help="As for align.")
+@click.option("--inlier-threshold", type=click.FloatRange(min=0, min_open=True), help="As for align.")
+@click.option("--invert", is_flag=True, help="As for align.")
+@click.option("--drop-invalid", is_flag=True, help="As for align.")
+@click.option("--allow-degenerate", is_flag=True, help="As for align.")
+@click.pass_context
+def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_threshold, invert, drop_invalid,
+          allow_degenerate):
+    """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
+
+    \b
+    Columns/keys: source, target (required); id, correspondences, weights, output, matrix_out,
+    aligned, rerun, inliers_out (optional). Relative paths are relative to the manifest's folder.
+    One bad pair never stops the others: it gets an error record with the message and the exit
+    code align would have given.
+    """
+    from .batch import run_batch
+
+    summary = run_batch(
+        manifest,
+        results,
+        jobs=jobs,
+        resume=resume,
+        options=dict(method=method, scale=scale, robust=robust, inlier_threshold=inlier_threshold,
+                     invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate),
+        progress=sys.stderr.isatty(),
+    )
+    click.echo(summary.text)
+    if summary.failed:
+        ctx.exit(1)
+
+
+@cli.command(epilog=EXIT_CODES)
+@click.argument("transform", type=click.Path(dir_okay=False))
+@click.argument("input_path", metavar="INPUT", type=click.Path(dir_okay=False))
+@click.argument("output", type=click.Path(dir_okay=False))
+@click.option("--invert", is_flag=True, help="Apply the inverse transform.")
+def apply(transform, input_path, output, invert):
+    """Apply a saved TRANSFORM (rotorreg JSON or a 4x4 text matrix) to the mesh or point cloud INPUT.
+
+    Writes OUTPUT (format by extension) with the same point order and faces, atomically.
+    """
+    from .align import apply_file
+
+    click.echo(apply_file(transform, input_path, output, invert=invert))
 
 
 @cli.command()
