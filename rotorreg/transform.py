@@ -201,13 +201,15 @@ class Transform:
         if not det > 0:
             raise InputError(f"expected a rotation block with positive determinant, got det = {det:.6g}")
         s = float(np.cbrt(det))
-        R = A / s
+        if abs(s - 1.0) <= 1e-12:
+            s = 1.0                      # rigid: keep the block bit-exact
+        R = A / s if s != 1.0 else A.copy()
         err = np.abs(R @ R.T - np.eye(3)).max()
         if err > atol:
             raise InputError(f"expected the 3x3 block to be a scaled rotation, but R·Rᵀ differs from I by {err:.3g}")
         q = matrix_to_quaternion(R)
         R = quaternion_to_matrix(q) if err > 1e-12 else R
-        return cls(R, M[:3, 3], s if abs(s - 1.0) > 1e-12 else 1.0, q)
+        return cls(R, M[:3, 3], s, q)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Transform":
