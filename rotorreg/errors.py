@@ -50,6 +50,7 @@ class DegenerateError(RotorregError, ValueError):
     def __init__(self, message: str, degeneracy=None, index=None):
         self.degeneracy = degeneracy
         self.index = index
+        self.reason = message   # the message without the library's hint on how to proceed
         super().__init__(message)
 
 

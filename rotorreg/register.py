@@ -315,18 +315,21 @@ def _check_degeneracy(gap, allow, P, Q, single):
     if allow or (gap >= DEGENERATE_BELOW if single else not (np.asarray(gap) < DEGENERATE_BELOW).any()):
         return
     bad = np.asarray(gap) < DEGENERATE_BELOW
-    hint = "pass allow_degenerate=True to get one optimal rotation"
     if single:
-        raise DegenerateError(
-            f"the rotation is not determined by the data: {_degenerate_reason(P, Q, None)} "
-            f"(degeneracy g_H = {float(gap):.3g} < {DEGENERATE_BELOW:g}); {hint}", degeneracy=float(gap))
-    index = _first_index(bad)
-    idx = (index,) if isinstance(index, int) else index
-    raise DegenerateError(
-        f"the rotation is not determined by the data for {int(bad.sum())} of {bad.size} batch members; "
-        f"the first is member {index}: {_degenerate_reason(P, Q, idx)} "
-        f"(g_H = {float(np.asarray(gap)[idx]):.3g} < {DEGENERATE_BELOW:g}); {hint}",
-        degeneracy=np.asarray(gap), index=index)
+        reason = (f"the rotation is not determined by the data: {_degenerate_reason(P, Q, None)} "
+                  f"(degeneracy g_H = {float(gap):.3g} < {DEGENERATE_BELOW:g})")
+        err = DegenerateError(f"{reason}; pass allow_degenerate=True to get one optimal rotation",
+                              degeneracy=float(gap))
+    else:
+        index = _first_index(bad)
+        idx = (index,) if isinstance(index, int) else index
+        reason = (f"the rotation is not determined by the data for {int(bad.sum())} of {bad.size} batch members; "
+                  f"the first is member {index}: {_degenerate_reason(P, Q, idx)} "
+                  f"(g_H = {float(np.asarray(gap)[idx]):.3g} < {DEGENERATE_BELOW:g})")
+        err = DegenerateError(f"{reason}; pass allow_degenerate=True to get one optimal rotation",
+                              degeneracy=np.asarray(gap), index=index)
+    err.reason = reason
+    raise err
 
 
 def _rotation_matrix(q, single, R=None):

@@ -16,7 +16,7 @@ import numpy as np
 
 import rotorreg
 from rotorreg import io
-from rotorreg.errors import InputError, UsageError
+from rotorreg.errors import DegenerateError, InputError, UsageError
 from rotorreg.register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW
 
 
@@ -181,8 +181,12 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
     tgt = io.load(target)
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
                                 drop_invalid=drop_invalid)
-    res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
-                            robust=robust, inlier_threshold=inlier_threshold)
+    try:
+        res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
+                                robust=robust, inlier_threshold=inlier_threshold)
+    except DegenerateError as exc:
+        raise DegenerateError(f"{source} -> {target}: {exc.reason}; use --allow-degenerate to get one optimal "
+                              "rotation", degeneracy=exc.degeneracy) from exc
 
     warnings = []
     if info["dropped"]:

@@ -1,0 +1,379 @@
+"""End-to-end tests of the installed ``rotorreg`` executable on real files (issue 3).
+
+Each test runs the real console script as a subprocess; inputs are files from ../shared/realdata or
+files this test writes; outputs are read back with independent readers (numpy, plyfile, json, rerun).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import rotorreg
+from rotorreg import io
+
+EXE = str(Path(sys.executable).with_name("rotorreg"))
+RERUN = str(Path(sys.executable).with_name("rerun"))
+REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+needs_realdata = pytest.mark.skipif(not REALDATA.is_dir(), reason=f"real data folder {REALDATA} is absent")
+
+R_TRUE = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+T_TRUE = np.array([0.25, -3.0, 1.5])
+
+
+def run(*args, cwd=None, check_rc=None):
+    env = dict(os.environ, CI="1")
+    env.pop("ROTORREG_DEBUG", None)
+    proc = subprocess.run([EXE, *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+    if check_rc is not None:
+        assert proc.returncode == check_rc, (proc.returncode, proc.stdout, proc.stderr)
+    return proc
+
+
+def assert_one_line_error(proc, code, *needles):
+    """The failing-well contract: exit code, one stderr line 'rotorreg: error: ...', nothing on stdout."""
+    assert proc.returncode == code, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("rotorreg: error: "), lines[0]
+    assert "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+def moved_copy(points, path, faces=None):
+    """Write ``R_TRUE·p + T_TRUE`` of every point to ``path`` and return the array."""
+    q = points @ R_TRUE.T + T_TRUE
+    io.save(path, q, faces)
+    return q
+
+
+def rotation_error(R):
+    return np.linalg.norm(R - R_TRUE) / np.sqrt(2.0)
+
+
+# --- start-up and help ------------------------------------------------------------------------
+
+def test_help_lists_commands_and_exit_codes():
+    proc = run("--help", check_rc=0)
+    for word in ("align", "batch", "apply", "synth", "demo", "bench", "Exit codes"):
+        assert word in proc.stdout
+    proc = run("align", "--help", check_rc=0)
+    assert "Exit codes" in proc.stdout and "3  the rotation is not determined" in proc.stdout
+
+
+def test_help_imports_no_numpy_and_cli_methods_match_library():
+    """Guards the instant --help: the command module must load click alone."""
+    code = ("import sys; import rotorreg_cli.main as m; "
+            "bad = [k for k in ('numpy', 'rotorreg', 'open3d', 'rerun', 'trimesh') if k in sys.modules]; "
+            "print(bad); print(list(m.METHODS))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[0] == "[]"
+    assert out[1] == str(list(rotorreg.METHODS))
+
+
+def test_version():
+    proc = run("--version", check_rc=0)
+    assert proc.stdout.strip() == f"rotorreg {rotorreg.__version__}"
+
+
+# --- align on real files -------------------------------------------------------------------------
+
+@needs_realdata
+def test_align_bunny_all_outputs(tmp_path):
+    src_path = REALDATA / "trimesh" / "bunny.ply"
+    src = io.load(src_path)
+    tgt = moved_copy(src.points, tmp_path / "bunny_moved.ply", src.faces)
+    out, mat, aligned, rrd = (tmp_path / n for n in ("t.json", "m.txt", "aligned.ply", "run.rrd"))
+    proc = run("align", src_path, tmp_path / "bunny_moved.ply", "-o", out, "--matrix-out", mat,
+               "--aligned", aligned, "--rerun", rrd, check_rc=0)
+    assert "rotation" in proc.stdout and "rmse" in proc.stdout and "8171 pairs" in proc.stdout
+    d = json.loads(out.read_text())
+    for key in ("matrix", "rotation", "translation", "scale", "centroid_source", "centroid_target", "metrics",
+                "diagnostics", "method", "source", "target", "rotorreg_version"):
+        assert key in d, key
+    assert set(d["rotation"]) >= {"matrix", "quaternion_wxyz", "axis", "angle_deg"}
+    assert set(d["metrics"]) >= {"n", "rmse_before", "rmse", "max", "median"}
+    assert set(d["diagnostics"]) >= {"degeneracy", "well_determined"}
+    assert d["source"] == {"path": str(src_path), "points": 8171, "format": "ply"}
+    M = np.array(d["matrix"])
+    assert rotation_error(M[:3, :3]) < 1e-12
+    assert np.allclose(M[:3, 3], T_TRUE, atol=1e-12)
+    assert d["metrics"]["n"] == 8171 and d["metrics"]["rmse"] < 1e-12
+    # target ≈ matrix · [source; 1]
+    homog = np.c_[src.points, np.ones(len(src.points))] @ M.T
+    assert np.abs(homog[:, :3] - tgt).max() < 1e-12
+    # --matrix-out: four lines of four numbers, numpy.loadtxt reads it, full precision
+    lines = mat.read_text().splitlines()
+    assert len(lines) == 4 and all(len(line.split()) == 4 for line in lines)
+    assert np.array_equal(np.loadtxt(mat), M)
+    # --aligned: every vertex in order, faces kept, float64
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(aligned))
+    assert ply["vertex"]["x"].dtype == np.float64
+    al = io.load(aligned)
+    assert np.abs(al.points - tgt).max() < 1e-12
+    assert np.array_equal(al.faces, src.faces)
+    # --rerun: a valid recording
+    ver = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True,
+                         env=dict(os.environ, CI="1"), timeout=120)
+    assert ver.returncode == 0 and "1 file verified without error" in (ver.stdout + ver.stderr)
+
+
+@needs_realdata
+@pytest.mark.parametrize("name", [
+    "trimesh/fuze.ply", "trimesh/fuze_ascii.ply", "trimesh/fuze.obj", "trimesh/suzanne.ply", "trimesh/ballA.off",
+    "trimesh/teapot.stl", "trimesh/Duck.glb", "trimesh/points_ascii.ply", "trimesh/points_bin.ply",
+    "trimesh/points_cloudcompare.xyz", "trimesh/points_agisoft.xyz", "pcl/bunny.pcd", "pcl/bun0.pcd",
+    "pcl/colored_cloud.pcd", "pcl/milk.pcd", "trimesh/quadknot.obj",
+])
+def test_align_every_format_against_a_moved_copy(tmp_path, name):
+    """Every input format, through the real loader, gives the known transform (order is preserved)."""
+    path = REALDATA / name
+    g = io.load(path)
+    moved_copy(g.points, tmp_path / "moved.npy")
+    proc = run("align", path, tmp_path / "moved.npy", "--json", check_rc=0)
+    d = json.loads(proc.stdout)
+    scale = float(np.abs(g.points).max())
+    M = np.array(d["matrix"])
+    tol = 1e-5 if g.points.dtype == np.float32 else 1e-9
+    assert rotation_error(M[:3, :3]) < tol, name
+    assert np.allclose(M[:3, 3], T_TRUE, atol=tol * max(scale, 1.0))
+    assert d["metrics"]["n"] == len(g.points)
+
+
+@needs_realdata
+def test_nan_points_are_an_error_or_dropped(tmp_path):
+    path = REALDATA / "pcl" / "table_scene_mug_stereo_textured.pcd"
+    g = io.load(path)
+    bad = ~np.isfinite(g.points).all(axis=1)
+    assert bad.any() and len(g.points) == 640 * 480
+    fin = np.where(np.isfinite(g.points), g.points, 0.0)
+    moved = fin @ R_TRUE.T + T_TRUE
+    np.save(tmp_path / "moved.npy", moved)
+    proc = run("align", path, tmp_path / "moved.npy", "-o", tmp_path / "o.json")
+    assert_one_line_error(proc, 1, str(path), f"{int(bad.sum())} of the paired points", f"point {int(np.argmax(bad))}",
+                          "--drop-invalid")
+    assert not (tmp_path / "o.json").exists()
+    proc = run("align", path, tmp_path / "moved.npy", "--drop-invalid", "-o", tmp_path / "o.json", check_rc=0)
+    assert f"dropped {int(bad.sum())}" in proc.stderr
+    d = json.loads((tmp_path / "o.json").read_text())
+    assert d["metrics"]["dropped"] == int(bad.sum()) and d["metrics"]["n"] == int((~bad).sum())
+    assert rotation_error(np.array(d["rotation"]["matrix"])) < 1e-9
+
+
+# --- options ---------------------------------------------------------------------------------------
+
+def _cloud(n=300, seed=0):
+    return np.random.default_rng(seed).normal(size=(n, 3)) * [2.0, 1.0, 0.5]
+
+
+def test_invert_scale_weights_and_json_only(tmp_path):
+    P = _cloud()
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", 2.5 * P @ R_TRUE.T + T_TRUE)
+    d = json.loads(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--scale", "--json", check_rc=0).stdout)
+    assert abs(d["scale"] - 2.5) < 1e-12 and rotation_error(np.array(d["rotation"]["matrix"])) < 1e-13
+    inv = json.loads(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--scale", "--invert", "--json",
+                         check_rc=0).stdout)
+    assert np.allclose(np.array(inv["matrix"]) @ np.array(d["matrix"]), np.eye(4), atol=1e-12)
+    assert inv["direction"].startswith("T_source_target")
+    np.savetxt(tmp_path / "w.txt", np.linspace(0.5, 2.0, len(P)))
+    d = json.loads(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--scale", "-w", tmp_path / "w.txt",
+                       "--json", check_rc=0).stdout)
+    assert abs(d["scale"] - 2.5) < 1e-12
+
+
+@pytest.mark.parametrize("method", rotorreg.METHODS)
+def test_methods(tmp_path, method):
+    P = _cloud()
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", P @ R_TRUE.T + T_TRUE)
+    d = json.loads(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--method", method, "--json",
+                       check_rc=0).stdout)
+    assert d["method"] == method
+    assert rotation_error(np.array(d["rotation"]["matrix"])) < 1e-9
+
+
+def test_synth_shuffled_pair_with_correspondences(tmp_path):
+    out = tmp_path / "pair"
+    run("synth", out, "--shape", "box", "-n", "800", "--rotation", "singular", "--shuffle", "--seed", "4",
+        "--format", "ply", check_rc=0)
+    truth = json.loads((out / "truth.json").read_text())
+    d = json.loads(run("align", out / "source.ply", out / "target.ply", "-c", out / "correspondences.txt",
+                       "--json", check_rc=0).stdout)
+    assert np.allclose(d["matrix"], truth["matrix"], atol=1e-12)
+    # the paper's method fails on this rotation; the default does not
+    p = json.loads(run("align", out / "source.ply", out / "target.ply", "-c", out / "correspondences.txt",
+                       "--method", "paper", "--json").stdout or "{}")
+    if p:
+        assert not np.allclose(p["matrix"], truth["matrix"], atol=1e-6)
+
+
+def test_robust_tls_with_inliers_out(tmp_path):
+    rng = np.random.default_rng(3)
+    P = _cloud(400)
+    Q = P @ R_TRUE.T + T_TRUE + 1e-3 * rng.normal(size=P.shape)
+    out = rng.permutation(len(P))[:200]
+    Q[out] = rng.uniform(-5, 5, size=(200, 3))
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", Q)
+    d = json.loads(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--robust", "tls", "--inliers-out",
+                       tmp_path / "inl.txt", "--json", check_rc=0).stdout)
+    assert rotation_error(np.array(d["rotation"]["matrix"])) < 1e-3
+    assert d["robust"]["kernel"] == "tls" and d["robust"]["inliers"] == 200
+    table = np.loadtxt(tmp_path / "inl.txt", skiprows=1, dtype=np.int64)
+    assert table.shape == (400, 3)
+    assert set(np.flatnonzero(table[:, 2] == 0)) == set(out.tolist())
+
+
+def test_apply_json_and_text_round_trip(tmp_path):
+    P = _cloud()
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", P @ R_TRUE.T + T_TRUE)
+    run("align", tmp_path / "p.npy", tmp_path / "q.npy", "-o", tmp_path / "t.json", "--matrix-out",
+        tmp_path / "m.txt", check_rc=0)
+    run("apply", tmp_path / "t.json", tmp_path / "p.npy", tmp_path / "a.npy", check_rc=0)
+    assert np.abs(np.load(tmp_path / "a.npy") - (P @ R_TRUE.T + T_TRUE)).max() < 1e-12
+    run("apply", tmp_path / "m.txt", tmp_path / "a.npy", tmp_path / "b.ply", "--invert", check_rc=0)
+    assert np.abs(io.load(tmp_path / "b.ply").points - P).max() < 1e-12
+    assert_one_line_error(run("apply", tmp_path / "p.npy", tmp_path / "p.npy", tmp_path / "c.npy"), 1, "p.npy")
+
+
+def test_demo_writes_everything(tmp_path):
+    proc = run("demo", tmp_path / "demo", check_rc=0)
+    assert "truth" in proc.stdout and "error" in proc.stdout and "rerun" in proc.stdout
+    for name in ("source.ply", "target.ply", "truth.json", "transform.json", "matrix.txt", "aligned.ply",
+                 "alignment.rrd"):
+        assert (tmp_path / "demo" / name).is_file(), name
+    truth = json.loads((tmp_path / "demo" / "truth.json").read_text())
+    got = json.loads((tmp_path / "demo" / "transform.json").read_text())
+    assert np.allclose(got["matrix"], truth["matrix"], atol=1e-3)
+
+
+# --- failing well ----------------------------------------------------------------------------------
+
+@pytest.fixture
+def pair(tmp_path):
+    P = _cloud(50)
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", P @ R_TRUE.T + T_TRUE)
+    return tmp_path / "p.npy", tmp_path / "q.npy"
+
+
+def test_missing_file(pair, tmp_path):
+    assert_one_line_error(run("align", tmp_path / "nope.ply", pair[1]), 1, "nope.ply")
+
+
+def test_unsupported_extension(pair, tmp_path):
+    (tmp_path / "x.abc").write_text("1 2 3\n")
+    assert_one_line_error(run("align", tmp_path / "x.abc", pair[1]), 1, "x.abc", ".ply")
+
+
+@needs_realdata
+@pytest.mark.parametrize("name", ["trimesh/empty.ply", "trimesh/ply_empty_header.ply"])
+def test_empty_and_header_only_ply(pair, name):
+    assert_one_line_error(run("align", REALDATA / name, pair[1]), 1, name.split("/")[1])
+
+
+@needs_realdata
+def test_truncated_ply(pair, tmp_path):
+    raw = (REALDATA / "trimesh" / "bunny.ply").read_bytes()
+    (tmp_path / "cut.ply").write_bytes(raw[: len(raw) // 2])
+    assert_one_line_error(run("align", tmp_path / "cut.ply", pair[1]), 1, "cut.ply")
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".obj", ".npy", ".stl"])
+def test_garbage_bytes(pair, tmp_path, suffix):
+    (tmp_path / f"junk{suffix}").write_bytes(bytes(range(256)) * 7)
+    assert_one_line_error(run("align", tmp_path / f"junk{suffix}", pair[1]), 1, f"junk{suffix}")
+
+
+def test_mismatched_counts(pair, tmp_path):
+    np.save(tmp_path / "short.npy", _cloud(49))
+    assert_one_line_error(run("align", pair[0], tmp_path / "short.npy"), 1, "50 points", "49")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_nonfinite(pair, tmp_path, bad):
+    Q = np.load(pair[1])
+    Q[[7, 9]] = bad
+    np.save(tmp_path / "bad.npy", Q)
+    assert_one_line_error(run("align", pair[0], tmp_path / "bad.npy"), 1, "bad.npy", "2 of", "point 7")
+
+
+def test_correspondence_index_out_of_range(pair, tmp_path):
+    (tmp_path / "c.txt").write_text("source_index target_index\n0 0\n1 1\n2 50\n")
+    assert_one_line_error(run("align", *pair, "-c", tmp_path / "c.txt"), 1, "c.txt", "line 4")
+
+
+def test_negative_weight(pair, tmp_path):
+    w = np.ones(50)
+    w[3] = -1
+    np.savetxt(tmp_path / "w.txt", w)
+    assert_one_line_error(run("align", *pair, "-w", tmp_path / "w.txt"), 1, "w.txt")
+
+
+def test_pickled_npy_is_refused(pair, tmp_path):
+    with open(tmp_path / "evil.npy", "wb") as fh:
+        np.save(fh, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    assert_one_line_error(run("align", tmp_path / "evil.npy", pair[1]), 1, "evil.npy")
+    assert pickle  # the stdlib module is what np.save used
+
+
+def test_collinear_points_exit_3_or_allowed(tmp_path):
+    t = np.linspace(-1, 1, 20)[:, None]
+    P = t * [1.0, 2.0, 3.0]
+    np.save(tmp_path / "p.npy", P)
+    np.save(tmp_path / "q.npy", P @ R_TRUE.T + T_TRUE)
+    assert_one_line_error(run("align", tmp_path / "p.npy", tmp_path / "q.npy", "-o", tmp_path / "o.json"), 3,
+                          "collinear", "--allow-degenerate")
+    assert not (tmp_path / "o.json").exists()
+    proc = run("align", tmp_path / "p.npy", tmp_path / "q.npy", "--allow-degenerate", "--json", check_rc=0)
+    d = json.loads(proc.stdout)
+    assert d["diagnostics"]["degeneracy"] < 1e-10 and not d["diagnostics"]["well_determined"]
+    assert d["metrics"]["rmse"] < 1e-12            # one optimal rotation
+    assert "not determined" in proc.stderr
+
+
+def test_output_folder_missing(pair, tmp_path):
+    assert_one_line_error(run("align", *pair, "-o", tmp_path / "no" / "o.json"), 2, "--output", "does not exist")
+
+
+def test_output_equal_to_an_input_is_refused_and_input_untouched(pair):
+    before = pair[1].read_bytes()
+    assert_one_line_error(run("align", *pair, "--aligned", pair[1]), 2, "--aligned", "input")
+    assert pair[1].read_bytes() == before
+
+
+def test_unknown_option_is_a_usage_error(pair):
+    assert_one_line_error(run("align", *pair, "--frobnicate"), 2, "--frobnicate")
+
+
+def test_failed_run_leaves_existing_outputs_untouched(tmp_path):
+    t = np.linspace(-1, 1, 20)[:, None] * [1.0, 2.0, 3.0]
+    np.save(tmp_path / "p.npy", t)
+    np.save(tmp_path / "q.npy", t + 1)
+    (tmp_path / "o.json").write_text("keep me")
+    (tmp_path / "m.txt").write_text("keep me too")
+    proc = run("align", tmp_path / "p.npy", tmp_path / "q.npy", "-o", tmp_path / "o.json", "--matrix-out",
+               tmp_path / "m.txt", "--rerun", tmp_path / "r.rrd")
+    assert proc.returncode == 3
+    assert (tmp_path / "o.json").read_text() == "keep me" and (tmp_path / "m.txt").read_text() == "keep me too"
+    assert not (tmp_path / "r.rrd").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.txt", "o.json", "p.npy", "q.npy"]
+
+
+def test_debug_shows_traceback(pair, tmp_path):
+    proc = run("--debug", "align", tmp_path / "nope.ply", pair[1])
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
