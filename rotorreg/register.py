@@ -232,34 +232,36 @@ def _needs_rescale(m) -> bool:
         total = m.spp + m.sqq + sum(m.b)
         if not math.isfinite(total):
             return True
-        return any(0.0 < v < _TINY or v > _HUGE for v in (m.spp, m.sqq))
+        # a zero sum of squares is either all-coincident points or an underflow: the rescale tells
+        return any(v < _TINY or v > _HUGE for v in (m.spp, m.sqq))
     checks = np.stack([m.spp, m.sqq, *m.b])
     if not np.isfinite(checks).all():
         return True
     squares = checks[:2]
-    return bool(((squares > 0) & ((squares < _TINY) | (squares > _HUGE))).any())
+    return bool(((squares < _TINY) | (squares > _HUGE)).any())
 
 
 def _moments(P, Q, w, centre):
     """Moments with validity checks; data too large or small for squares is rescaled by powers of 2."""
     single = P.ndim == 2
     compute = _moments_single if single else _moments_batch
-    m = compute(P, Q, w, centre)
+    with np.errstate(over="ignore", invalid="ignore"):   # NaN/Inf and overflow are detected below
+        m = compute(P, Q, w, centre)
     if not _needs_rescale(m):
         return m
     _check_finite_inputs(P, Q)   # NaN/Inf are an error; otherwise the sums over- or underflowed
     exps = []
     scaled = []
-    for A in (P, Q):
-        top = float(np.abs(A).max())
-        e = math.frexp(top)[1] if top > 0 else 0
-        exps.append(e)
-        scaled.append(np.ldexp(A, -e))
+    for A in (P, Q):        # per batch member: members of very different scales may share a batch
+        top = np.abs(A).max(axis=(-2, -1))
+        e = np.where(top > 0, np.frexp(np.where(top > 0, top, 1.0))[1], 0)
+        exps.append(int(e) if single else e)
+        scaled.append(np.ldexp(A, -np.asarray(e)[..., None, None]))
     m = compute(scaled[0], scaled[1], w, centre)
     m.exp_p, m.exp_q = exps
     if centre:
-        m.cp = np.ldexp(m.cp, m.exp_p)
-        m.cq = np.ldexp(m.cq, m.exp_q)
+        m.cp = np.ldexp(m.cp, np.asarray(m.exp_p)[..., None])
+        m.cq = np.ldexp(m.cq, np.asarray(m.exp_q)[..., None])
     return m
 
 

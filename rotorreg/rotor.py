@@ -22,8 +22,8 @@ __all__ = ["rotor_from_covariance", "paper_from_covariance", "NEWTON_CAP"]
 NEWTON_CAP = 60
 _EPS = 2.0**-52
 _SHIFT0 = 2.0**-44  # initial Cholesky shift above μ1, relative to ‖B‖_F
-_SHIFT_GROWTH = 2.0**12
-_SHIFT_TRIES = 6
+_SHIFT_GROWTH = 16.0
+_SHIFT_TRIES = 12
 #: Below this gap the deflated-cubic estimate of g_H is replaced by symmetric eigenvalues.
 _GAP_RECHECK = 1e-4
 
@@ -244,20 +244,41 @@ def _sym_matvec(g, v):
 
 
 def _top_eigenvector(n, mu, fro, ops):
-    """Unit eigenvector of ``N`` for its top eigenvalue ``mu`` (approximate), singularity-free.
+    """Unit eigenvector of ``N`` for its top eigenvalue, from an estimate ``mu`` of it; singularity-free.
 
-    Inverse iteration with the Cholesky factor of ``(μ + δ)I − N``: start from the column of ``A⁻¹``
-    with the largest diagonal entry (its component along v1 is at least about 1/2, so no rotation is
-    special — unlike the fixed right-hand side of paper eq. 5.7), then one more step with the same
-    factor. ``δ`` grows by 2¹² where a pivot is not positive (``mu`` below μ1 by rounding).
+    Inverse iteration with the Cholesky factor of ``A = m·I − N`` for a shift ``m`` just above μ1:
+
+    1. ``m = mu + δ`` with ``δ = 2⁻⁴⁴‖B‖_F``, raised 16-fold while a pivot is not positive (``mu`` may be
+       below μ1 by rounding — by up to ``ε‖B‖/g_H`` when the top eigenvalues are close).
+    2. Newton on ``det(mI − N)`` evaluated through the factor (``d/dm log det = tr A⁻¹``, so the step is
+       ``1/tr A⁻¹``), from above, while the step exceeds ``2δ``. Unlike the quartic's coefficients, the
+       factor is backward stable, so ``m − μ1`` gets down to ~ε‖B‖ even when ``g_H`` is 1e-10: that keeps
+       v1 separated from v2 in the iteration below. Well-conditioned problems need no step here.
+    3. Start from the column of ``A⁻¹`` with the largest diagonal entry (its component along v1 is at
+       least about 1/2, so no rotation is special — unlike the fixed right-hand side of paper eq. 5.7),
+       then one more multiplication by ``A⁻¹``.
     """
-    shift = _SHIFT0 * fro
+    delta = _SHIFT0 * fro
+    shift = delta
     for _ in range(_SHIFT_TRIES):
         g, ok = _cholesky_inverse(n, mu, shift, ops)
         bad = ops.not_(ok)
         if not ops.any(bad):
             break
         shift = ops.where(bad, shift * _SHIFT_GROWTH, shift)
+    m = mu + shift
+    done = ops.not_(ok)
+    for _ in range(NEWTON_CAP):
+        step = ops.div(1.0, g[0] + g[4] + g[7] + g[9])
+        active = (step > 2.0 * delta) & ops.not_(done)
+        if not ops.any(active):
+            break
+        m_new = m - step
+        g_new, ok_new = _cholesky_inverse(n, m_new, 0.0, ops)
+        accept = active & ok_new
+        done = done | ops.not_(accept)
+        m = ops.where(accept, m_new, m)
+        g = tuple(ops.where(accept, a, b) for a, b in zip(g_new, g))
     g00, g01, g02, g03, g11, g12, g13, g22, g23, g33 = g
     k = ops.argmax4(g00, g11, g22, g33)
     x0 = (
