@@ -45,7 +45,9 @@ def _ratio(a, b):
 def _open3d():
     try:
         import open3d as o3d
-    except Exception:  # noqa: BLE001 - report, don't fail
+    except Exception as exc:  # noqa: BLE001 - report, don't fail
+        print(f"note: open3d cannot be imported ({exc}); its columns show n/a. On Debian/Ubuntu it needs "
+              "the system library libusb-1.0-0: apt-get install libusb-1.0-0", file=sys.stderr)
         return None
     return o3d
 
@@ -161,6 +163,62 @@ def bench_batch(echo, quick=False):
     return t_ours, t_svd, t_o3d
 
 
+def bench_robust(echo, quick=False):
+    """Issue 4: 50% of the correspondences replaced by random points, Gaussian noise on the rest.
+    Targets: rotation within 1e-3 rad and translation within 1% of the scan size, where plain least
+    squares is far off; compared with Open3D's RANSAC on the same correspondences (accuracy and time)."""
+    from scipy.spatial.transform import Rotation
+
+    import rotorreg_synth
+
+    o3d = _open3d()
+    trials = 3 if quick else 10
+    n = 2000
+    echo(f"robust registration: {n}-point torus pairs, 50% outliers, noise 0.2% (median / worst of {trials} seeds)")
+    rows = {}
+    for seed in range(trials):
+        pair = rotorreg_synth.make_pair("torus", n=n, rotation="random", noise=2e-3, outliers=0.5, seed=seed)
+        P, Q = pair.source, pair.matched_target()
+        R_true, t_true = pair.transform.rotation, pair.transform.translation
+        size = float(np.linalg.norm(P.max(0) - P.min(0)))
+
+        def record(name, fn):
+            t0 = time.perf_counter()
+            R, t = fn()
+            dt = time.perf_counter() - t0
+            err_r = float(np.linalg.norm(Rotation.from_matrix(R @ R_true.T).as_rotvec()))
+            err_t = float(np.linalg.norm(t - t_true)) / size
+            rows.setdefault(name, []).append((err_r, err_t, dt))
+
+        record("least squares", lambda: (lambda r: (r.rotation, r.translation))(rotorreg.register(P, Q)))
+        for kernel in ("tls", "cauchy", "huber"):
+            record(f"rotorreg {kernel}",
+                   lambda k=kernel: (lambda r: (r.rotation, r.translation))(rotorreg.register(P, Q, robust=k)))
+        if o3d is not None:
+            idx = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
+            sigma = float(pair.params.get("noise_sigma", 2e-3))
+
+            def ransac():
+                o3d.utility.random.seed(seed)
+                a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+                b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
+                res = o3d.pipelines.registration.registration_ransac_based_on_correspondence(
+                    a, b, idx, 5 * sigma * np.sqrt(3),
+                    o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
+                    o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.999))
+                M = np.asarray(res.transformation)
+                return M[:3, :3], M[:3, 3]
+
+            record("open3d RANSAC", ransac)
+    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err / size':>22} {'time':>11}")
+    for name, vals in rows.items():
+        a = np.array(vals)
+        echo(f"  {name:<16} {np.median(a[:, 0]):10.2e} / {a[:, 0].max():9.2e} "
+             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11}")
+    echo("")
+    return rows
+
+
 def _run_child(args, env=None):
     """Run a command; return (wall seconds, peak RSS in MiB, completed returncode)."""
     t0 = time.perf_counter()
@@ -257,5 +315,11 @@ def run_benchmarks(quick=False, only="all", echo=print):
         bench_register(echo, quick)
     if only in ("batch", "all"):
         bench_batch(echo, quick)
+    if only in ("robust", "all"):
+        bench_robust(echo, quick)
     if only in ("cli", "all"):
         bench_cli(echo, quick)
+    if only in ("batch-files", "all"):
+        from .bench_batch import bench_batch_files
+
+        bench_batch_files(echo, quick)

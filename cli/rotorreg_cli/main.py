@@ -208,7 +208,7 @@ def demo(outdir):
 
 @cli.command()
 @click.option("--quick", is_flag=True, help="Fewer sizes and repetitions (a smoke run, not for the README).")
-@click.option("--only", type=click.Choice(["register", "batch", "cli", "all"]), default="all",
+@click.option("--only", type=click.Choice(["register", "batch", "robust", "cli", "batch-files", "all"]), default="all",
               show_default=True, help="Which table to measure.")
 def bench(quick, only):
     """Measure rotorreg against its peers in one run and print times and ratios."""
