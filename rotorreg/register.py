@@ -346,6 +346,10 @@ def _quaternion_array(q, single):
     return np.array(q) if single else np.stack(q, axis=-1)
 
 
+def _at_least(g, threshold):
+    return np.asarray(g) >= threshold if np.ndim(g) else bool(g >= threshold)
+
+
 class RotationEstimate:
     """Result of :func:`estimate_rotation`.
 
@@ -380,13 +384,12 @@ class RotationEstimate:
     @property
     def determined(self):
         """True where ``g_H >= 1e-10``: the rotation is unique."""
-        return np.asarray(self.degeneracy) >= DEGENERATE_BELOW if np.ndim(self.degeneracy) else self.degeneracy >= DEGENERATE_BELOW
+        return _at_least(self.degeneracy, DEGENERATE_BELOW)
 
     @property
     def well_determined(self):
         """True where ``g_H >= 1e-4``: unique and well conditioned."""
-        g = self.degeneracy
-        return np.asarray(g) >= ILL_CONDITIONED_BELOW if np.ndim(g) else g >= ILL_CONDITIONED_BELOW
+        return _at_least(self.degeneracy, ILL_CONDITIONED_BELOW)
 
     def __repr__(self) -> str:
         return f"RotationEstimate(method={self.method!r}, quaternion={self.quaternion}, degeneracy={self.degeneracy})"
@@ -453,7 +456,6 @@ def estimate_rotation(source, target, weights=None, *, method="rotor", allow_deg
     q, _mu1, gap, its, R = _run_method(method, m, single)
     _check_degeneracy(gap, allow_degenerate, P, Q, single)
     iterations = int(its) if single else np.asarray(its, dtype=np.int64)
-    R = R if R is None or not single else R
     return RotationEstimate(_quaternion_array(q, single), R, gap, iterations, method)
 
 
@@ -496,8 +498,8 @@ class Registration(Transform):
 
     @property
     def well_determined(self):
-        g = self.degeneracy
-        return np.asarray(g) >= ILL_CONDITIONED_BELOW if np.ndim(g) else g >= ILL_CONDITIONED_BELOW
+        """True where ``g_H >= 1e-4``: unique and well conditioned."""
+        return _at_least(self.degeneracy, ILL_CONDITIONED_BELOW)
 
     @property
     def residuals(self) -> np.ndarray:

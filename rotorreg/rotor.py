@@ -397,13 +397,16 @@ def rotor_from_covariance(b, bound=None):
     v, ok = _top_eigenvector(n, mu, fro if scalar else np.where(zero, 1.0, fro), ops)
     mu1 = _rayleigh(n, v)
     mu2 = _second_root(c2, c1, mu1, tol, ops)
+    # p'(μ1) = (μ1 − μ2)(μ1 − μ3)(μ1 − μ4): near zero when μ1 is (nearly) multiple, where the cubic's
+    # Newton iterates are noise (a triple top eigenvalue, e.g. target = −source of a cube): recheck then.
+    dp1 = (4.0 * mu1 * mu1 + 2.0 * c2) * mu1 + c1
     if scalar:
         gap = (mu1 - mu2) / mu1 if mu1 > 0 else 0.0
-        if gap < _GAP_RECHECK:
+        if gap < _GAP_RECHECK or dp1 < _GAP_RECHECK**2 * mu1 * mu1 * mu1:
             gap = float(_gap_from_eigenvalues(n))
         return v, math.ldexp(mu1, e), gap, int(iterations), ok
     gap = np.where(mu1 > 0, ops.div(mu1 - mu2, mu1), 0.0)
-    recheck = (gap < _GAP_RECHECK) & ~zero
+    recheck = ((gap < _GAP_RECHECK) | (dp1 < _GAP_RECHECK**2 * mu1 * mu1 * mu1)) & ~zero
     if recheck.any():
         gap = np.where(recheck, _gap_from_eigenvalues(n), gap)
     identity = (1.0, 0.0, 0.0, 0.0)
