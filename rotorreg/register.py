@@ -130,13 +130,18 @@ def _small_gram(P, Q, w, centre):
     total = g6[6]
     if not centre:
         return b, spp, sqq, total, None
-    s = g6[:6]
-    cs = [v / total for v in s]
-    spp_c = spp - (s[0] * cs[0] + s[1] * cs[1] + s[2] * cs[2])
-    sqq_c = sqq - (s[3] * cs[3] + s[4] * cs[4] + s[5] * cs[5])
-    if spp_c >= 4.0 * (spp - spp_c) and sqq_c >= 4.0 * (sqq - sqq_c):
-        b = tuple(b[3 * i + k] - s[i] * cs[3 + k] for i in range(3) for k in range(3))
-        return b, spp_c, sqq_c, total, cs
+    s0, s1, s2, s3, s4, s5 = g6[:6]
+    inv = 1.0 / total
+    c0, c1, c2, c3, c4, c5 = s0 * inv, s1 * inv, s2 * inv, s3 * inv, s4 * inv, s5 * inv
+    dp = s0 * c0 + s1 * c1 + s2 * c2
+    dq = s3 * c3 + s4 * c4 + s5 * c5
+    if spp >= 5.0 * dp and sqq >= 5.0 * dq:          # offsets at most half the spread
+        b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
+        b = (b00 - s0 * c3, b01 - s0 * c4, b02 - s0 * c5,
+             b10 - s1 * c3, b11 - s1 * c4, b12 - s1 * c5,
+             b20 - s2 * c3, b21 - s2 * c4, b22 - s2 * c5)
+        return b, spp - dp, sqq - dq, total, [c0, c1, c2, c3, c4, c5]
+    cs = [c0, c1, c2, c3, c4, c5]
     c = np.array(cs)
     Xc = X[:, :6] - c
     G = (Xc.T @ Xc if w is None else Xc.T @ (Xc * w[:, None])).tolist()

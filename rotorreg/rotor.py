@@ -381,10 +381,11 @@ def rotor_from_covariance(b, bound=None):
             return (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0, True
         zero = False
         e = math.frexp(m)[1]
+        b = tuple(map(math.ldexp(1.0, -e).__mul__, b))     # exact: a power of two
     else:
         zero = m == 0
         e = np.frexp(np.where(zero, 1.0, m))[1]
-    b = tuple(ops.ldexp(v, -e) for v in b)
+        b = tuple(np.ldexp(v, -e) for v in b)
     n = horn_matrix(b)
     c2, c1, c0, fro2 = _char_poly(b, n)
     fro = ops.sqrt(fro2)
