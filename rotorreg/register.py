@@ -80,7 +80,8 @@ def _validate(source, target, weights):
     except (TypeError, ValueError):
         raise InputError(f"expected `weights` to be numeric, got {type(weights).__name__}") from None
     if w.shape != (n,) and w.shape != P.shape[:-1]:
-        raise InputError(f"expected `weights` to have shape ({n},) or {P.shape[:-1]}, got {w.shape}")
+        expected = f"({n},)" if P.ndim == 2 else f"({n},) or {P.shape[:-1]}"
+        raise InputError(f"expected `weights` to have shape {expected} (one per point pair), got {w.shape}")
     if not np.isfinite(w).all():
         i = _first_index(~np.isfinite(w))
         raise InputError(f"`weights` must be finite: weights[{i}] = {w[i]}")

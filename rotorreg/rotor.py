@@ -304,12 +304,14 @@ def _rayleigh(n, v):
 def _second_root(c2, c1, mu1, tol, ops):
     """μ2: largest root of the deflated cubic ``det(μI − N)/(μ − μ1)``, by Newton down from ``mu1``.
 
-    Clamped to ``μ2 ≥ −μ1/3`` (from Σμ = 0 and μ3, μ4 ≤ μ2).
+    Clamped to ``μ2 ≥ −μ1/3`` (from Σμ = 0 and μ3, μ4 ≤ μ2). Also returns the cubic's derivative at
+    the result, ``(μ2 − μ3)(μ2 − μ4)``, small where μ2 is (nearly) multiple and so only ~√ε accurate.
     """
     a1 = c2 + mu1 * mu1
     a0 = c1 + mu1 * a1
     nu = mu1
     if ops is _ScalarOps:
+        dq = 0.0
         for _ in range(NEWTON_CAP):
             dq = (3.0 * nu + 2.0 * mu1) * nu + a1
             if not dq > 0:
@@ -318,7 +320,7 @@ def _second_root(c2, c1, mu1, tol, ops):
             if not step > tol:
                 break
             nu -= step
-        return max(nu, -mu1 / 3.0)
+        return max(nu, -mu1 / 3.0), dq
     for _ in range(NEWTON_CAP):
         q = ((nu + mu1) * nu + a1) * nu + a0
         dq = (3.0 * nu + 2.0 * mu1) * nu + a1
@@ -327,7 +329,8 @@ def _second_root(c2, c1, mu1, tol, ops):
         if not active.any():
             break
         nu = np.where(active, nu - step, nu)
-    return np.maximum(nu, -mu1 / 3.0)
+    dq = (3.0 * nu + 2.0 * mu1) * nu + a1
+    return np.maximum(nu, -mu1 / 3.0), dq
 
 
 def _gap_from_eigenvalues(n_entries) -> np.ndarray:
@@ -397,17 +400,20 @@ def rotor_from_covariance(b, bound=None):
     mu, iterations = _newton_top_root(c2, c1, c0, mu, tol, ops)
     v, ok = _top_eigenvector(n, mu, fro if scalar else np.where(zero, 1.0, fro), ops)
     mu1 = _rayleigh(n, v)
-    mu2 = _second_root(c2, c1, mu1, tol, ops)
-    # p'(μ1) = (μ1 − μ2)(μ1 − μ3)(μ1 − μ4): near zero when μ1 is (nearly) multiple, where the cubic's
-    # Newton iterates are noise (a triple top eigenvalue, e.g. target = −source of a cube): recheck then.
+    mu2, dq2 = _second_root(c2, c1, mu1, tol, ops)
+    # Polynomial roots lose accuracy at multiple eigenvalues; recheck with symmetric eigenvalues when
+    # the gap is small, when p'(μ1) = (μ1 − μ2)(μ1 − μ3)(μ1 − μ4) is near zero (a triple top eigenvalue,
+    # e.g. target = −source of a cube, makes the cubic's iterates noise) or when μ2 is nearly multiple.
     dp1 = (4.0 * mu1 * mu1 + 2.0 * c2) * mu1 + c1
+    mu1_2 = mu1 * mu1
     if scalar:
         gap = (mu1 - mu2) / mu1 if mu1 > 0 else 0.0
-        if gap < _GAP_RECHECK or dp1 < _GAP_RECHECK**2 * mu1 * mu1 * mu1:
+        if gap < _GAP_RECHECK or dp1 < _GAP_RECHECK**2 * mu1_2 * mu1 or dq2 < _GAP_RECHECK * mu1_2:
             gap = float(_gap_from_eigenvalues(n))
         return v, math.ldexp(mu1, e), gap, int(iterations), ok
     gap = np.where(mu1 > 0, ops.div(mu1 - mu2, mu1), 0.0)
-    recheck = ((gap < _GAP_RECHECK) | (dp1 < _GAP_RECHECK**2 * mu1 * mu1 * mu1)) & ~zero
+    recheck = ((gap < _GAP_RECHECK) | (dp1 < _GAP_RECHECK**2 * mu1_2 * mu1)
+               | (dq2 < _GAP_RECHECK * mu1_2)) & ~zero
     if recheck.any():
         gap = np.where(recheck, _gap_from_eigenvalues(n), gap)
     identity = (1.0, 0.0, 0.0, 0.0)
