@@ -198,7 +198,7 @@ def test_planar_point_sets(kind):
     # planar isotropic set (a regular hexagon) in a tilted plane: g_H = 1
     P = O.regular_polygon(6) @ plane.T
     est = estimate_rotation(P, P @ R.T)
-    assert est.degeneracy == pytest.approx(1.0, abs=5e-7)   # μ2 = μ3 is a double root: √ε accuracy
+    assert est.degeneracy == pytest.approx(1.0, abs=1e-12)   # μ2 = μ3 double: rechecked by eigvalsh
     assert O.rot_error(est.matrix, R) <= 1e-15 * 4
 
 
@@ -933,8 +933,8 @@ def test_degeneracy_isotropic_sets_is_four_thirds(kind):
     for q in O.random_quaternions(rng, 10):
         R = O.quat_to_matrix(q)
         est = estimate_rotation(S, S @ R.T)
-        # μ2 = μ3 = μ4 is a triple root of the deflated cubic: only ~ε^(1/3) accuracy (measured ≤ 1e-5)
-        assert est.degeneracy == pytest.approx(4.0 / 3.0, abs=4e-5)
+        # μ2 = μ3 = μ4 is a triple root of the deflated cubic: the symmetric-eigenvalue recheck makes it exact
+        assert est.degeneracy == pytest.approx(4.0 / 3.0, abs=1e-12)
         assert O.rot_error(est.matrix, R) <= 1e-15 * 4
 
 
@@ -946,8 +946,8 @@ def test_degeneracy_planar_isotropic_is_one(k):
         R = O.quat_to_matrix(q)
         P = O.regular_polygon(k, radius=2.5)
         est = estimate_rotation(P, P @ R.T)
-        # μ2 = μ3 = 0 is a double eigenvalue here, which polynomial root-finding resolves to ~√ε only
-        assert est.degeneracy == pytest.approx(1.0, abs=5e-7)
+        # μ2 = μ3 = 0 is a double eigenvalue (√ε by polynomial roots): guards the eigenvalue recheck
+        assert est.degeneracy == pytest.approx(1.0, abs=1e-12)
 
 
 def test_degeneracy_noise_free_closed_form_and_scale_invariance():
