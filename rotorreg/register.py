@@ -33,7 +33,7 @@ DEGENERATE_BELOW = 1e-10
 #: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
 ILL_CONDITIONED_BELOW = 1e-4
 
-_SMALL_N = 512          # up to here one (N, 7) Gram product is fastest
+_SMALL_N = 20_000       # up to here one (N, 7) Gram product is fastest
 _CHUNK = 16384          # rows per chunk in the large-N pass (two 384 KiB buffers)
 _HUGE = 2.0**900        # sums of squares outside [_TINY, _HUGE] are recomputed on rescaled data
 _TINY = 2.0**-900

@@ -586,3 +586,52 @@ def test_property_register_matches_umeyama(q, n, exp, log_s, sigma, weighted, wi
     if sigma == 0.0:
         assert O.rot_error(res.rotation, R) <= bound
     assert res.iterations <= NEWTON_CAP
+
+
+# --- the two moment paths (one Gram product for small N, a chunked pass for large N) -------------
+
+@pytest.mark.parametrize("weighted", [False, True])
+@pytest.mark.parametrize("offset", [0.0, 1e3])
+@pytest.mark.parametrize("n", [5, 1000, 40_000])
+def test_chunked_and_gram_moment_paths_agree(monkeypatch, weighted, offset, n):
+    """Guards the large-N chunked pass (provisional centre, residual-mean refinement, strided dots)
+    against the small-N Gram path and the SVD oracle, for register and estimate_rotation."""
+    import importlib
+
+    reg = importlib.import_module("rotorreg.register")
+    rng = np.random.default_rng(n)
+    R = O.quat_to_matrix(O.random_quaternions(rng, 1)[0])
+    P = rng.normal(size=(n, 3)) * [3.0, 1.0, 0.5] + offset
+    Q = P @ R.T + [1.0, -2.0, 0.5] + 1e-3 * rng.normal(size=(n, 3))
+    w = rng.uniform(0.1, 2.0, n) if weighted else None
+    results = {}
+    for small in (10**9, 0):               # every N through the Gram path, then through the chunked one
+        monkeypatch.setattr(reg, "_SMALL_N", small)
+        results[small] = (rotorreg.register(P, Q, w), rotorreg.estimate_rotation(P - P.mean(0), Q - Q.mean(0), w))
+    (ra, ea), (rb, eb) = results.values()
+    assert np.abs(ra.rotation - rb.rotation).max() < 1e-12
+    assert np.abs(ra.translation - rb.translation).max() < 1e-12 * (1 + offset)
+    assert np.abs(ea.matrix - eb.matrix).max() < 1e-12
+    assert ra.degeneracy == pytest.approx(rb.degeneracy, rel=1e-9)
+    assert np.allclose(ra.centroid_source, rb.centroid_source, rtol=0, atol=1e-12 * (1 + offset))
+    # and both match an independent weighted Kabsch
+    ww = np.ones(n) if w is None else w
+    cp, cq = ww @ P / ww.sum(), ww @ Q / ww.sum()
+    H = (P - cp).T @ ((Q - cq) * ww[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R_svd = Vt.T @ D @ U.T
+    assert np.abs(rb.rotation - R_svd).max() < 1e-10
+
+
+def test_chunked_path_reports_nonfinite_input(monkeypatch):
+    """Guards NaN detection in the chunked pass: the first bad row is named."""
+    import importlib
+
+    reg = importlib.import_module("rotorreg.register")
+    monkeypatch.setattr(reg, "_SMALL_N", 0)
+    P = np.random.default_rng(0).normal(size=(30_000, 3))
+    Q = P.copy()
+    Q[12_345, 1] = np.nan
+    with pytest.raises(rotorreg.InputError, match="12345"):
+        rotorreg.register(P, Q)
