@@ -377,3 +377,20 @@ def test_failed_run_leaves_existing_outputs_untouched(tmp_path):
 def test_debug_shows_traceback(pair, tmp_path):
     proc = run("--debug", "align", tmp_path / "nope.ply", pair[1])
     assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_everything_but_bench_works_without_open3d(pair, tmp_path):
+    """Guards the promise that open3d is needed only by `rotorreg bench`: with an open3d that fails to
+    import (as on a machine without libusb), align, apply and the recording still work."""
+    shadow = tmp_path / "shadow"
+    shadow.mkdir()
+    (shadow / "open3d.py").write_text("raise ImportError('libusb-1.0.so.0: cannot open shared object file')\n")
+    env = dict(os.environ, CI="1", PYTHONPATH=str(shadow))
+    proc = subprocess.run([EXE, "align", *map(str, pair), "--rerun", str(tmp_path / "r.rrd"), "-o",
+                           str(tmp_path / "t.json")], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    proc = subprocess.run([sys.executable, "-c", "import open3d"], capture_output=True, text=True, env=env)
+    assert "libusb" in proc.stderr                       # the shadow really is in the way
+    code = "from rotorreg_cli.bench import _open3d; print(_open3d())"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.stdout.strip() == "None" and "apt-get install libusb-1.0-0" in proc.stderr
