@@ -150,38 +150,46 @@ def _char_poly(b, n):
     return -2.0 * fro2, -8.0 * det_b, _det4_sym(*n), fro2
 
 
-def _newton_top_root(c2, c1, c0, mu, tol, ops):
-    """Largest root of the quartic by Newton from an upper bound ``mu`` (paper §5, Algorithm 1 l. 10–13).
+def _horner(coeffs, x):
+    """Value and derivative at ``x`` of the monic polynomial ``xⁿ + c₀xⁿ⁻¹ + … + cₙ₋₁``."""
+    p, dp = 1.0, 0.0
+    for c in coeffs:
+        dp = dp * x + p
+        p = p * x + c
+    return p, dp
 
-    All roots are real and the quartic is convex right of the largest, so the iterates decrease
-    monotonically; we stop when a step is at most ``tol`` (scale-invariant), is not positive or not
-    finite, or after ``NEWTON_CAP`` steps. Returns ``(mu, iterations)``.
+
+def _newton_down(coeffs, x, tol, ops):
+    """Largest root of a monic polynomial with real roots, by Newton from an upper bound ``x``.
+
+    Right of its largest root such a polynomial is increasing and convex, so the iterates decrease
+    monotonically (paper §5, Algorithm 1 lines 10–13). We stop when a step is at most ``tol``
+    (scale-invariant), is not positive or not finite, or after ``NEWTON_CAP`` steps: every call is
+    bounded. Returns ``(root, derivative there, iterations)``.
     """
-    if ops is _ScalarOps:               # one problem: plain float loop, no masks
+    if ops is _ScalarOps:               # one problem: a plain float loop, no masks
         iterations = 0
+        dp = 0.0
         for _ in range(NEWTON_CAP):
-            mu2 = mu * mu
-            dp = (4.0 * mu2 + 2.0 * c2) * mu + c1
+            p, dp = _horner(coeffs, x)
             if not dp > 0:
                 break
-            step = (((mu2 + c2) * mu + c1) * mu + c0) / dp
+            step = p / dp
             if not step > tol:
                 break
-            mu -= step
+            x -= step
             iterations += 1
-        return mu, iterations
-    iterations = np.zeros(np.shape(mu), dtype=np.int64)
+        return x, dp, iterations
+    iterations = np.zeros(np.shape(x), dtype=np.int64)
     for _ in range(NEWTON_CAP):
-        mu2 = mu * mu
-        p = ((mu2 + c2) * mu + c1) * mu + c0
-        dp = (4.0 * mu2 + 2.0 * c2) * mu + c1
+        p, dp = _horner(coeffs, x)
         step = ops.div(p, dp)
         active = step > tol
         if not active.any():
             break
-        mu = np.where(active, mu - step, mu)
+        x = np.where(active, x - step, x)
         iterations += active
-    return mu, iterations
+    return x, _horner(coeffs, x)[1], iterations
 
 
 def _cholesky_inverse(n, mu, shift, ops):
@@ -308,29 +316,8 @@ def _second_root(c2, c1, mu1, tol, ops):
     the result, ``(μ2 − μ3)(μ2 − μ4)``, small where μ2 is (nearly) multiple and so only ~√ε accurate.
     """
     a1 = c2 + mu1 * mu1
-    a0 = c1 + mu1 * a1
-    nu = mu1
-    if ops is _ScalarOps:
-        dq = 0.0
-        for _ in range(NEWTON_CAP):
-            dq = (3.0 * nu + 2.0 * mu1) * nu + a1
-            if not dq > 0:
-                break
-            step = (((nu + mu1) * nu + a1) * nu + a0) / dq
-            if not step > tol:
-                break
-            nu -= step
-        return max(nu, -mu1 / 3.0), dq
-    for _ in range(NEWTON_CAP):
-        q = ((nu + mu1) * nu + a1) * nu + a0
-        dq = (3.0 * nu + 2.0 * mu1) * nu + a1
-        step = ops.div(q, dq)
-        active = step > tol
-        if not active.any():
-            break
-        nu = np.where(active, nu - step, nu)
-    dq = (3.0 * nu + 2.0 * mu1) * nu + a1
-    return np.maximum(nu, -mu1 / 3.0), dq
+    nu, dq, _ = _newton_down((mu1, a1, c1 + mu1 * a1), mu1, tol, ops)
+    return (max(nu, -mu1 / 3.0) if ops is _ScalarOps else np.maximum(nu, -mu1 / 3.0)), dq
 
 
 def _gap_from_eigenvalues(n_entries) -> np.ndarray:
@@ -397,7 +384,7 @@ def rotor_from_covariance(b, bound=None):
         hs = ops.ldexp(bound, -e)
         mu = ops.where(hs < mu, hs, mu)
     tol = 4.0 * _EPS * fro
-    mu, iterations = _newton_top_root(c2, c1, c0, mu, tol, ops)
+    mu, _, iterations = _newton_down((0.0, c2, c1, c0), mu, tol, ops)
     v, ok = _top_eigenvector(n, mu, fro if scalar else np.where(zero, 1.0, fro), ops)
     mu1 = _rayleigh(n, v)
     mu2, dq2 = _second_root(c2, c1, mu1, tol, ops)
