@@ -151,12 +151,12 @@ def _char_poly(b, n):
 
 
 def _horner(coeffs, x):
-    """Value and derivative at ``x`` of the monic polynomial ``xⁿ + c₀xⁿ⁻¹ + … + cₙ₋₁``."""
-    p, dp = 1.0, 0.0
-    for c in coeffs:
-        dp = dp * x + p
-        p = p * x + c
-    return p, dp
+    """Value and derivative at ``x`` of the monic cubic or quartic ``xⁿ + c₀xⁿ⁻¹ + … + cₙ₋₁``."""
+    if len(coeffs) == 3:
+        a, b, c = coeffs
+        return ((x + a) * x + b) * x + c, (3.0 * x + 2.0 * a) * x + b
+    a, b, c, d = coeffs
+    return (((x + a) * x + b) * x + c) * x + d, ((4.0 * x + 3.0 * a) * x + 2.0 * b) * x + c
 
 
 def _newton_down(coeffs, x, tol, ops):
@@ -316,7 +316,14 @@ def _second_root(c2, c1, mu1, tol, ops):
     the result, ``(μ2 − μ3)(μ2 − μ4)``, small where μ2 is (nearly) multiple and so only ~√ε accurate.
     """
     a1 = c2 + mu1 * mu1
-    nu, dq, _ = _newton_down((mu1, a1, c1 + mu1 * a1), mu1, tol, ops)
+    # Start at Samuelson's bound for the largest of μ2, μ3, μ4 given their sum −μ1 and their sum of
+    # squares 4‖B‖² − μ1² = −2c2 − μ1² (it is ≤ μ1): fewer Newton steps than starting at μ1.
+    spread = (2.0 / 3.0) * (-2.0 * c2 - mu1 * mu1 - mu1 * mu1 / 3.0)
+    if ops is _ScalarOps:
+        start = min(mu1, -mu1 / 3.0 + math.sqrt(max(spread, 0.0)))
+    else:
+        start = np.minimum(mu1, -mu1 / 3.0 + np.sqrt(np.maximum(spread, 0.0)))
+    nu, dq, _ = _newton_down((mu1, a1, c1 + mu1 * a1), start, tol, ops)
     return (max(nu, -mu1 / 3.0) if ops is _ScalarOps else np.maximum(nu, -mu1 / 3.0)), dq
 
 
