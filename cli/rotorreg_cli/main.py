@@ -131,10 +131,11 @@ def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_th
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
-    Columns/keys: source, target (required); id, correspondences, weights, output, matrix_out,
-    aligned, rerun, inliers_out (optional). Relative paths are relative to the manifest's folder.
-    One bad pair never stops the others: it gets an error record with the message and the exit
-    code align would have given.
+    Columns/keys: source, target (required); id (default: the manifest line number), correspondences,
+    weights, output, matrix_out, aligned, rerun, inliers_out (optional). Relative paths are
+    relative to the manifest's folder. One bad pair never stops the others: it gets an error record
+    with the message and the exit code align would have given. --resume keeps earlier records
+    (errors included) and runs only the pairs that have none.
     """
     from .batch import run_batch
 
@@ -222,7 +223,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
     try:
-        cli.main(args=argv, prog_name="rotorreg", standalone_mode=False)
+        # without standalone mode click returns ctx.exit()'s code instead of raising
+        rc = cli.main(args=argv, prog_name="rotorreg", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
     except click.exceptions.Abort:
@@ -253,7 +255,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         click.echo("rotorreg: error: interrupted", err=True)
         return 130
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover
