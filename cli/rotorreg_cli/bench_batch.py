@@ -22,13 +22,10 @@ import numpy as np
 
 
 def _rotation(rng):
+    from rotorreg.transform import quaternion_to_matrix
+
     q = rng.standard_normal(4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return quaternion_to_matrix(q / np.linalg.norm(q))
 
 
 def make_pairs(folder, count, n=10_000, seed=0):
