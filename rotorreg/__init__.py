@@ -2,7 +2,8 @@
 
 __version__ = "0.1.0"
 
-from .errors import DegenerateError, DependencyError, EstimationError, FileError, InputError, RotorregError, UsageError
+from .errors import (DegenerateError, DependencyError, EstimationError, FileError, InputError, NonFiniteError,
+                     RotorregError, UsageError)
 from .register import METHODS, Registration, RotationEstimate, estimate_rotation, register
 from .transform import Transform
 
@@ -16,6 +17,7 @@ __all__ = [
     "Transform",
     "RotorregError",
     "InputError",
+    "NonFiniteError",
     "FileError",
     "UsageError",
     "DependencyError",

@@ -17,6 +17,10 @@ class InputError(RotorregError, ValueError):
     """An argument or a data set is not what was expected (shape, value, NaN, weights...)."""
 
 
+class NonFiniteError(InputError):
+    """Coordinates with NaN or Inf; the message gives the first bad index and how many there are."""
+
+
 class FileError(InputError):
     """A file cannot be read or written as asked: missing, unsupported, empty, corrupt.
 

@@ -316,6 +316,13 @@ def _check_points(points) -> np.ndarray:
     return np.ascontiguousarray(pts, dtype=np.float64)
 
 
+def _is_packed_xyz_double(dtype: np.dtype) -> bool:
+    """True for a record of exactly native float64 x, y, z at offsets 0, 8, 16 (a view is (n, 3))."""
+    if dtype.names != ("x", "y", "z") or dtype.itemsize != 24:
+        return False
+    return all(dtype.fields[c][0] == np.dtype("=f8") and dtype.fields[c][1] == 8 * i for i, c in enumerate("xyz"))
+
+
 def _xyz_columns(p: Path, columns: dict, where: str) -> np.ndarray:
     """Stack the x, y, z columns of a structured record array into ``(n, 3)`` float64."""
     missing = [c for c in "xyz" if c not in columns]
@@ -470,7 +477,10 @@ def _load_ply(p: Path):
             f"{', '.join(names) or 'none'}",
         )
     vertex = data["vertex"].data
-    points = _xyz_columns(p, {n: vertex[n] for n in vertex.dtype.names or ()}, "PLY vertex element")
+    if _is_packed_xyz_double(vertex.dtype):     # the common float64 cloud: one contiguous copy
+        points = np.array(vertex.view(np.dtype("=f8")).reshape(-1, 3))
+    else:
+        points = _xyz_columns(p, {n: vertex[n] for n in vertex.dtype.names or ()}, "PLY vertex element")
     faces = None
     if "face" in names:
         face = data["face"].data

@@ -12,7 +12,7 @@ import numpy as np
 
 from . import rotor as _rotor
 from .baselines import horn_from_covariance, svd_from_covariance
-from .errors import DegenerateError, EstimationError, InputError
+from .errors import DegenerateError, EstimationError, InputError, NonFiniteError
 from .transform import Transform, quaternion_to_matrix, rotation_entries
 
 __all__ = [
@@ -57,11 +57,11 @@ def _first_index(mask: np.ndarray):
     return idx[0] if len(idx) == 1 else idx
 
 
-def _nonfinite_error(name: str, a: np.ndarray) -> InputError:
+def _nonfinite_error(name: str, a: np.ndarray) -> NonFiniteError:
     bad = ~np.isfinite(a).all(axis=-1)
     first = _first_index(bad)
-    row = a[first] if isinstance(first, int) else a[first]
-    return InputError(f"`{name}` has {int(bad.sum())} point(s) with NaN or Inf coordinates; "
+    row = a[first]
+    return NonFiniteError(f"`{name}` has {int(bad.sum())} point(s) with NaN or Inf coordinates; "
                       f"the first is index {first}: {np.asarray(row).tolist()}")
 
 
@@ -352,6 +352,37 @@ def _quaternion_array(q, single):
     return np.array(q) if single else np.stack(q, axis=-1)
 
 
+def _median(r: np.ndarray) -> float:
+    """Median of a 1-D array, partitioning a copy of it only once (np.median sorts more than needed)."""
+    n = r.size
+    k = n // 2
+    part = np.partition(r, [k - 1, k] if n % 2 == 0 else k)
+    return float(part[k]) if n % 2 else float(0.5 * (part[k - 1] + part[k]))
+
+
+def _squared_distances(P, Q, A, t) -> np.ndarray:
+    """``|Q_j + P_j·A − t|²`` for ``(..., N, 3)`` rows (``A = −s·Rᵀ`` gives the residuals of ``T``).
+
+    Large single problems go through cache-sized chunks: no (N, 3) temporaries, whose page faults
+    cost more than the arithmetic; einsum is several times faster than a norm over a length-3 axis.
+    """
+    if P.ndim != 2 or len(P) <= _CHUNK:
+        d = P @ A
+        d += Q
+        d -= t[..., None, :]
+        return np.einsum("...i,...i->...", d, d)
+    out = np.empty(len(P))
+    buf = np.empty((_CHUNK, 3))
+    for s in range(0, len(P), _CHUNK):
+        e = min(len(P), s + _CHUNK)
+        d = buf[: e - s]
+        np.matmul(P[s:e], A, out=d)
+        d += Q[s:e]
+        d -= t
+        np.einsum("ij,ij->i", d, d, out=out[s:e])
+    return out
+
+
 def _at_least(g, threshold):
     return np.asarray(g) >= threshold if np.ndim(g) else bool(g >= threshold)
 
@@ -510,11 +541,11 @@ class Registration(Transform):
     @property
     def residuals(self) -> np.ndarray:
         if self._residuals is None:
-            self._residuals = np.linalg.norm(self._target - self.apply(self._source), axis=-1)
+            A = -np.asarray(self.scale)[..., None, None] * np.swapaxes(self.rotation, -1, -2)
+            self._residuals = np.sqrt(_squared_distances(self._source, self._target, A, self.translation))
         return self._residuals
 
-    def _rms(self, r):
-        r2 = r * r
+    def _rms(self, r2):
         if self._weights is None:
             v = r2.mean(axis=-1)
         else:
@@ -524,11 +555,13 @@ class Registration(Transform):
 
     @property
     def rmse(self):
-        return self._rms(self.residuals)
+        r = self.residuals
+        return self._rms(r * r)
 
     @property
     def rmse_before(self):
-        return self._rms(np.linalg.norm(self._target - self._source, axis=-1))
+        identity = -np.eye(3)
+        return self._rms(_squared_distances(self._source, self._target, identity, np.zeros(3)))
 
     def to_dict(self) -> dict:
         """:meth:`Transform.to_dict` plus centroids, metrics and diagnostics (single problems)."""
@@ -541,7 +574,7 @@ class Registration(Transform):
             "rmse_before": self.rmse_before,
             "rmse": self.rmse,
             "max": float(r.max()),
-            "median": float(np.median(r)),
+            "median": _median(r),
         }
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),

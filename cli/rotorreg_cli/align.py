@@ -16,7 +16,7 @@ import numpy as np
 
 import rotorreg
 from rotorreg import io
-from rotorreg.errors import DegenerateError, InputError, UsageError
+from rotorreg.errors import DegenerateError, InputError, NonFiniteError, UsageError
 from rotorreg.register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW
 
 
@@ -69,6 +69,8 @@ def check_outputs(inputs: dict, outputs: dict) -> None:
 
 
 def _nonfinite_rows(a: np.ndarray) -> np.ndarray:
+    if np.isfinite(a).all():            # the common case, without a slow (N, 3) row reduction
+        return np.zeros(len(a), dtype=bool)
     return ~np.isfinite(a).all(axis=1)
 
 
@@ -97,28 +99,33 @@ def pair_points(src: io.Geometry, tgt: io.Geometry, *, correspondences=None, wei
         if w is not None:
             raise UsageError("weights given twice: in the correspondence file's third column and with --weights")
         w = io.load_weights(weights, len(P))
-    si_all = np.arange(len(P)) if si is None else si
-    ti_all = np.arange(len(P)) if ti is None else ti
-    bad_p, bad_q = _nonfinite_rows(P), _nonfinite_rows(Q)
-    bad = bad_p | bad_q
-    dropped = int(bad.sum())
-    if dropped:
-        if not drop_invalid:
-            for g, b, idx in ((src, bad_p, si), (tgt, bad_q, ti)):
-                if b.any():
-                    first = int(np.argmax(b))
-                    point_index = first if idx is None else int(idx[first])
-                    raise InputError(f"{g.path}: {int(b.sum())} of the paired points have NaN or Inf coordinates "
-                                     f"(the first is point {point_index}); use --drop-invalid to drop those pairs")
-        keep = ~bad
-        P, Q = P[keep], Q[keep]
-        si_all, ti_all = si_all[keep], ti_all[keep]
-        w = None if w is None else w[keep]
-        identity = False
-        if len(P) == 0:
-            raise InputError(f"every pair has NaN or Inf coordinates ({dropped} dropped), nothing left to align")
-    return P, Q, w, {"pairs": len(P), "dropped": dropped, "identity": identity,
-                     "pairs_index": np.stack([si_all, ti_all], axis=1)}
+    info = {"dropped": 0, "identity": identity, "source_index": si, "target_index": ti}
+    if drop_invalid:
+        bad = _nonfinite_rows(P) | _nonfinite_rows(Q)
+        info["dropped"] = dropped = int(bad.sum())
+        if dropped:
+            keep = ~bad
+            P, Q = P[keep], Q[keep]
+            w = None if w is None else w[keep]
+            base = np.arange(len(keep))
+            info.update(identity=False, source_index=(base if si is None else si)[keep],
+                        target_index=(base if ti is None else ti)[keep])
+            if len(P) == 0:
+                raise InputError(f"every pair has NaN or Inf coordinates ({dropped} dropped), nothing left to align")
+    info["pairs"] = len(P)
+    return P, Q, w, info
+
+
+def nonfinite_error(src, tgt, P, Q, info) -> InputError:
+    """The file-level message for NaN/Inf among the paired points (the library only names `source`)."""
+    for g, A, idx in ((src, P, info["source_index"]), (tgt, Q, info["target_index"])):
+        b = _nonfinite_rows(A)
+        if b.any():
+            first = int(np.argmax(b))
+            point_index = first if idx is None else int(idx[first])
+            return InputError(f"{g.path}: {int(b.sum())} of the paired points have NaN or Inf coordinates "
+                              f"(the first is point {point_index}); use --drop-invalid to drop those pairs")
+    return InputError("NaN or Inf among the paired points")
 
 
 def _write_matrix(path, matrix) -> None:
@@ -184,6 +191,8 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
     try:
         res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
                                 robust=robust, inlier_threshold=inlier_threshold)
+    except NonFiniteError as exc:           # checked inside register at no extra pass; name the file here
+        raise nonfinite_error(src, tgt, P, Q, info) from exc
     except DegenerateError as exc:
         raise DegenerateError(f"{source} -> {target}: {exc.reason}; use --allow-degenerate to get one optimal "
                               "rotation", degeneracy=exc.degeneracy) from exc
@@ -238,7 +247,9 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
             tmp = stack.enter_context(io.atomic_output(inliers_out))
             with open(tmp, "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
-                for (i, j), ok in zip(info["pairs_index"], res.inliers):
+                n = len(res.inliers)
+                si, ti = (np.arange(n) if v is None else v for v in (info["source_index"], info["target_index"]))
+                for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
             from rotorreg.recording import log_alignment, open_recording

@@ -7,7 +7,6 @@ ratios are rotorreg's time over the peer's, so < 1 means rotorreg is faster. Not
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -219,23 +218,49 @@ def bench_robust(echo, quick=False):
     return rows
 
 
-def _run_child(args, env=None):
-    """Run a command; return (wall seconds, peak RSS in MiB, completed returncode)."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err = proc.stderr.read().decode(errors="replace")
-    proc.stderr.close()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(map(str, args))} failed ({proc.returncode}): {err.strip()}")
-    return wall, usage.ru_maxrss / 1024.0
+def _run_child(args):
+    """Run a command with output discarded; return its wall time in seconds."""
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        pid = os.posix_spawn(args[0], list(args), os.environ,
+                             file_actions=[(os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0),
+                                           (os.POSIX_SPAWN_DUP2, err.fileno(), 2)])
+        _, status = os.waitpid(pid, 0)
+        wall = time.perf_counter() - t0
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0:
+            err.seek(0)
+            raise RuntimeError(f"{' '.join(map(str, args))} failed ({code}): {err.read().decode(errors='replace')}")
+    return wall
+
+
+# The kernel charges a process that execs with the memory high-water mark of the image it replaces,
+# and a child of this benchmark (which holds large arrays) starts as that image. So the peak is read
+# by a small wrapper process that forks, execs the command and reports the command's own rusage.
+_RSS_WRAPPER = r"""
+import os, sys
+pid = os.fork()
+if pid == 0:
+    fd = os.open(os.devnull, os.O_WRONLY); os.dup2(fd, 1)
+    os.execv(sys.argv[1], sys.argv[1:])
+_, status, ru = os.wait4(pid, 0)
+print(ru.ru_maxrss, os.waitstatus_to_exitcode(status))
+"""
+
+
+def _peak_rss_mib(args):
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", _RSS_WRAPPER, *map(str, args)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    if out[1] != "0":
+        raise RuntimeError(f"{' '.join(map(str, args))} failed ({out[1]})")
+    return int(out[0]) / 1024.0
 
 
 def _best_child(args, repeat=5):
-    runs = [_run_child(args) for _ in range(repeat)]
-    return min(r[0] for r in runs), max(r[1] for r in runs)
+    """Best wall time of ``repeat`` runs, and the peak RSS of one more run."""
+    return min(_run_child(args) for _ in range(repeat)), _peak_rss_mib(args)
 
 
 _NUMPY_READER = r"""
@@ -258,14 +283,21 @@ def bench_cli(echo, quick=False):
     two coordinate arrays; with ``--rerun``: extra time and file size per million points."""
     exe = str(Path(sys.executable).with_name("rotorreg"))
     py = sys.executable
+    # Byte-compile the three packages first, as an ordinary install does: with PYTHONDONTWRITEBYTECODE
+    # set (as on the project's machines) an editable checkout is otherwise recompiled on every start.
+    import compileall
+
+    import rotorreg_cli
+    import rotorreg_synth
+
+    for pkg in (rotorreg, rotorreg_cli, rotorreg_synth):
+        compileall.compile_dir(str(Path(pkg.__file__).parent), quiet=1)
     t_help, _ = _best_child([exe, "--help"], repeat=7)
     t_click, _ = _best_child([py, "-c", "import click"], repeat=7)
     echo("command line start-up (best of 7, wall time)")
     echo(f"  rotorreg --help          {_fmt_time(t_help):>11}")
     echo(f"  python -c 'import click' {_fmt_time(t_click):>11}   ratio = {t_help / t_click:.3f} (target <= 1.5)")
     echo("")
-    import rotorreg_synth  # noqa: F401 - the generator is part of the distribution
-
     from rotorreg import io
 
     n = 200_000 if quick else 1_000_000
