@@ -226,8 +226,12 @@ def _moments_batch(P, Q, w, centre):
         Qw = Q * w[..., None]
         ww = w
     B = np.swapaxes(P, -1, -2) @ Qw
-    m.spp = np.sum(ww * np.einsum("...nk,...nk->...n", P, P), axis=-1)
-    m.sqq = np.sum(ww * np.einsum("...nk,...nk->...n", Q, Q), axis=-1)
+    if w is None:
+        m.spp = np.einsum("...nk,...nk->...", P, P)
+        m.sqq = np.einsum("...nk,...nk->...", Q, Q)
+    else:
+        m.spp = np.einsum("...n,...nk,...nk->...", ww, P, P)
+        m.sqq = np.einsum("...n,...nk,...nk->...", ww, Q, Q)
     m.b = tuple(np.ascontiguousarray(np.moveaxis(B.reshape(B.shape[:-2] + (9,)), -1, 0)))
     return m
 
