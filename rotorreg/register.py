@@ -115,39 +115,37 @@ class _Moments:
 
 
 def _small_gram(P, Q, w, centre):
-    """Moments of a small problem from one (7×7) Gram product of ``[P Q 1]``, centred in floats.
+    """Moments of a small problem from one 6×6 Gram product of the centred ``[P Q]``.
 
-    Centring after the product (``B − W p̄ q̄ᵀ``) costs a relative error of about
-    ``ε·(1 + |p̄||q̄|/(σ_p σ_q))``; it is used only while the offsets are at most half the spread
-    (error ≤ 1.25 ε), otherwise the data are centred before the product.
+    The data are copied once into a ``(6, N)`` array: in that layout numpy's reductions and
+    broadcasting run over long contiguous rows, several times faster than over ``(N, 6)``.
+    Unweighted centroids come from numpy's pairwise row sums (accurate to a few ulps); weighted ones
+    from a dot product, refined by the residual mean of the centred rows.
     """
     n = P.shape[0]
-    X = np.concatenate((P, Q, np.ones((n, 1))), axis=1)
-    G = (X.T @ X if w is None else X.T @ (X * w[:, None])).tolist()
-    g0, g1, g2, g3, g4, g5, g6 = G
+    X = np.empty((6, n))
+    X[:3] = P.T
+    X[3:] = Q.T
+    cs = None
+    if w is None:
+        total = float(n)
+        if centre:
+            c = X.sum(axis=1) / total
+            X -= c[:, None]
+            cs = c.tolist()
+        G = (X @ X.T).tolist()
+    else:
+        total = float(w.sum())
+        if centre:
+            c = (X @ w) / total
+            X -= c[:, None]
+            r = (X @ w) / total
+            X -= r[:, None]
+            cs = (c + r).tolist()
+        G = (X @ (X * w).T).tolist()
+    g0, g1, g2, g3, g4, g5 = G
     b = (g0[3], g0[4], g0[5], g1[3], g1[4], g1[5], g2[3], g2[4], g2[5])
-    spp = g0[0] + g1[1] + g2[2]
-    sqq = g3[3] + g4[4] + g5[5]
-    total = g6[6]
-    if not centre:
-        return b, spp, sqq, total, None
-    s0, s1, s2, s3, s4, s5 = g6[:6]
-    inv = 1.0 / total
-    c0, c1, c2, c3, c4, c5 = s0 * inv, s1 * inv, s2 * inv, s3 * inv, s4 * inv, s5 * inv
-    dp = s0 * c0 + s1 * c1 + s2 * c2
-    dq = s3 * c3 + s4 * c4 + s5 * c5
-    if spp >= 5.0 * dp and sqq >= 5.0 * dq:          # offsets at most half the spread
-        b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
-        b = (b00 - s0 * c3, b01 - s0 * c4, b02 - s0 * c5,
-             b10 - s1 * c3, b11 - s1 * c4, b12 - s1 * c5,
-             b20 - s2 * c3, b21 - s2 * c4, b22 - s2 * c5)
-        return b, spp - dp, sqq - dq, total, [c0, c1, c2, c3, c4, c5]
-    cs = [c0, c1, c2, c3, c4, c5]
-    c = np.array(cs)
-    Xc = X[:, :6] - c
-    G = (Xc.T @ Xc if w is None else Xc.T @ (Xc * w[:, None])).tolist()
-    b = tuple(G[i][3 + k] for i in range(3) for k in range(3))
-    return b, G[0][0] + G[1][1] + G[2][2], G[3][3] + G[4][4] + G[5][5], total, cs
+    return b, g0[0] + g1[1] + g2[2], g3[3] + g4[4] + g5[5], total, cs
 
 
 def _moments_single(P, Q, w, centre):

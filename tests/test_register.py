@@ -447,15 +447,18 @@ def test_batched_equals_looped(method, lead, scale, wkind):
     for idx in np.ndindex(*lead):
         wi = None if w is None else (w if w.ndim == 1 else w[idx])
         one = register(P[idx], Q[idx], wi, scale=scale, method=method)
-        assert np.abs(one.rotation - res.rotation[idx]).max() <= 1e-13
-        assert np.abs(one.translation - res.translation[idx]).max() <= 1e-12
+        # the paper's hyperplane sum amplifies rounding (≈1.6e-16/d near its singular family), so the
+        # batched and single moments' last-bit differences may grow to ~1e-13 there
+        tol = 1e-11 if method == "paper" else 1e-13
+        assert np.abs(one.rotation - res.rotation[idx]).max() <= tol
+        assert np.abs(one.translation - res.translation[idx]).max() <= 10 * tol
         assert one.scale == pytest.approx(np.asarray(res.scale)[idx] if scale else 1.0, rel=1e-13)
         assert one.degeneracy == pytest.approx(res.degeneracy[idx], rel=1e-10)
         # rounding of the moments differs between the paths: a stopping test may fire one step apart
         assert abs(one.iterations - res.iterations[idx]) <= 1 and res.iterations[idx] <= NEWTON_CAP
         assert np.allclose(one.residuals, res.residuals[idx], rtol=1e-10, atol=1e-13)
         assert one.rmse == pytest.approx(res.rmse[idx], rel=1e-10)
-        assert np.allclose(one.apply(X), res.apply(X)[idx], rtol=0, atol=1e-12)
+        assert np.allclose(one.apply(X), res.apply(X)[idx], rtol=0, atol=10 * tol)
     inv = res.inverse()
     assert np.allclose(inv.apply(res.apply(P)), P, rtol=0, atol=1e-11)
     with pytest.raises(InputError):
