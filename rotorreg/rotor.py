@@ -104,7 +104,10 @@ class _ArrayOps:
 
     @staticmethod
     def maxabs(values):
-        return np.max(np.abs(np.stack(values)), axis=0)
+        out = np.abs(values[0])
+        for v in values[1:]:
+            np.maximum(out, np.abs(v), out=out)
+        return out
 
 
 def _ops_for(x):
@@ -161,7 +164,7 @@ def _horner(coeffs, x):
     return (((x + a) * x + b) * x + c) * x + d, ((4.0 * x + 3.0 * a) * x + 2.0 * b) * x + c
 
 
-def _newton_down(coeffs, x, tol, ops):
+def _newton_down(coeffs, x, tol, ops, _cap=NEWTON_CAP):
     """Largest root of a monic polynomial with real roots, by Newton from an upper bound ``x``.
 
     Right of its largest root such a polynomial is increasing and convex, so the iterates decrease
@@ -172,7 +175,7 @@ def _newton_down(coeffs, x, tol, ops):
     if ops is _ScalarOps:               # one problem: a plain float loop, no masks
         iterations = 0
         dp = 0.0
-        for _ in range(NEWTON_CAP):
+        for _ in range(_cap):
             p, dp = _horner(coeffs, x)
             if not dp > 0:
                 break
@@ -182,15 +185,27 @@ def _newton_down(coeffs, x, tol, ops):
             x -= step
             iterations += 1
         return x, dp, iterations
-    iterations = np.zeros(np.shape(x), dtype=np.int64)
-    for _ in range(NEWTON_CAP):
+    # A batch: all members step together while most are moving; once fewer than a quarter are, the
+    # stragglers (a few need 10–15 steps where most need 4) continue on their own.
+    x = np.array(x, dtype=np.float64)
+    iterations = np.zeros(x.shape, dtype=np.int64)
+    for count in range(_cap):
         p, dp = _horner(coeffs, x)
         step = ops.div(p, dp)
         active = step > tol
-        if not active.any():
-            break
+        n_active = np.count_nonzero(active)
+        if n_active == 0:
+            return x, dp, iterations
         x = np.where(active, x - step, x)
         iterations += active
+        if 4 * n_active < x.size:
+            idx = np.nonzero(active)
+            sub = [np.broadcast_to(c, x.shape)[idx] for c in coeffs]
+            xs, _, its = _newton_down(sub, x[idx], np.broadcast_to(tol, x.shape)[idx], ops,
+                                      _cap=_cap - count - 1)
+            x[idx] = xs
+            iterations[idx] += its
+            return x, _horner(coeffs, x)[1], iterations
     return x, _horner(coeffs, x)[1], iterations
 
 
