@@ -15,7 +15,7 @@ import rotorreg
 from rotorreg.errors import FileError, InputError
 from rotorreg.transform import Transform, quaternion_to_matrix
 
-from .rotations import ROTATION_PRESETS, make_rotation
+from .rotations import ROTATION_PRESETS, _finite_float, make_rotation
 from .shapes import SHAPES, make_shape
 
 __all__ = ["Pair", "make_pair", "write_pair", "truth_dict", "FORMATS", "MESH_FORMATS"]
@@ -90,22 +90,6 @@ class Pair:
 # --------------------------------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------------------------------
-def _finite_float(name, value, *, low=None, high=None, low_open=False) -> float:
-    if isinstance(value, bool):
-        raise InputError(f"expected `{name}` to be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"expected `{name}` to be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise InputError(f"expected a finite `{name}`, got {v}")
-    if low is not None and (v <= low if low_open else v < low):
-        raise InputError(f"expected `{name}` {'>' if low_open else '>='} {low}, got {v}")
-    if high is not None and v > high:
-        raise InputError(f"expected `{name}` <= {high}, got {v}")
-    return v
-
-
 def _int_option(name, value, low) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise InputError(f"expected `{name}` to be an integer, got {value!r}")

@@ -39,6 +39,22 @@ NEAR_SINGULAR_MIN_RAD = 1e-9
 NEAR_SINGULAR_MAX_RAD = 1e-6
 
 
+def _finite_float(name, value, *, low=None, high=None, low_open=False) -> float:
+    if isinstance(value, bool):
+        raise InputError(f"expected `{name}` to be a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"expected `{name}` to be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise InputError(f"expected a finite `{name}`, got {v}")
+    if low is not None and (v <= low if low_open else v < low):
+        raise InputError(f"expected `{name}` {'>' if low_open else '>='} {low}, got {v}")
+    if high is not None and v > high:
+        raise InputError(f"expected `{name}` <= {high}, got {v}")
+    return v
+
+
 def singular_residual(q) -> np.ndarray:
     """``q_w − q_x + q_y − q_z`` of ``(..., 4)`` unit quaternions: 0 on the singular family.
 
@@ -148,12 +164,7 @@ def make_rotation(preset: str, rng: np.random.Generator, *, angle_deg=None, axis
     if preset not in ROTATION_PRESETS:
         raise InputError(f"expected `rotation` to be one of {', '.join(ROTATION_PRESETS)}, got {preset!r}")
     if angle_deg is not None:
-        try:
-            angle_deg = float(angle_deg)
-        except (TypeError, ValueError):
-            raise InputError(f"expected `angle_deg` to be a number, got {angle_deg!r}") from None
-        if not math.isfinite(angle_deg):
-            raise InputError(f"expected a finite `angle_deg`, got {angle_deg}")
+        angle_deg = _finite_float("angle_deg", angle_deg)
     info: dict = {}
     if preset == "identity":
         if axis is not None or (angle_deg is not None and angle_deg != 0.0):
