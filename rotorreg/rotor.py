@@ -381,11 +381,11 @@ def rotor_from_covariance(b, bound=None):
     -----
     ``B`` is first scaled by a power of two (exact) so that its largest entry is in [1/2, 1): no overflow
     or underflow in the quartic, whatever the data's scale. Newton on the characteristic quartic runs from
-    ``min(S/2, √3‖B‖_F)`` (both bound μ1 from above) with a scale-invariant stopping rule and a cap. The
+    ``min(bound, √3‖B‖_F)`` (both bound μ1 from above) with a scale-invariant stopping rule and a cap. The
     eigenvector comes from inverse iteration with a Cholesky factor (see ``_top_eigenvector``), never
     from a fixed combination of hyperplanes, so no rotation is singular. μ1 is then re-read as the
-    Rayleigh quotient of that vector, and μ2 from the deflated cubic (symmetric eigenvalues when the gap
-    is below 1e-4, where polynomial roots lose accuracy).
+    Rayleigh quotient of that vector, and μ2 from the deflated cubic (symmetric eigenvalues where
+    polynomial roots lose accuracy: a gap below 1e-4, or μ1 or μ2 nearly multiple).
     """
     ops = _ops_for(b[0])
     scalar = ops is _ScalarOps
