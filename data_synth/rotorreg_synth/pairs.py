@@ -15,7 +15,7 @@ import rotorreg
 from rotorreg.errors import FileError, InputError
 from rotorreg.transform import Transform, quaternion_to_matrix
 
-from .rotations import ROTATION_PRESETS, _finite_float, make_rotation
+from .rotations import ROTATION_PRESETS, _finite_float, _vector3, make_rotation
 from .shapes import SHAPES, make_shape
 
 __all__ = ["Pair", "make_pair", "write_pair", "truth_dict", "FORMATS", "MESH_FORMATS"]
@@ -96,18 +96,6 @@ def _int_option(name, value, low) -> int:
     if value < low:
         raise InputError(f"expected `{name}` >= {low}, got {value}")
     return int(value)
-
-
-def _vector3(name, value):
-    if value is None:
-        return None
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"expected `{name}` to be 3 numbers, got {value!r}") from None
-    if a.shape != (3,) or not np.isfinite(a).all():
-        raise InputError(f"expected `{name}` to be 3 finite numbers, got {np.asarray(value).tolist()!r}")
-    return a
 
 
 def _rms_radius(points: np.ndarray) -> float:

@@ -74,13 +74,20 @@ def singular_angle_deg(axis) -> float:
     return math.degrees(2.0 * math.atan2(1.0, float(n[0] - n[1] + n[2])))
 
 
-def _unit_axis(axis) -> np.ndarray:
+def _vector3(name, value):
+    if value is None:
+        return None
     try:
-        a = np.asarray(axis, dtype=np.float64)
+        a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"expected `axis` to be 3 numbers, got {axis!r}") from None
+        raise InputError(f"expected `{name}` to be 3 numbers, got {value!r}") from None
     if a.shape != (3,) or not np.isfinite(a).all():
-        raise InputError(f"expected `axis` to be 3 finite numbers, got {np.asarray(axis).tolist()!r}")
+        raise InputError(f"expected `{name}` to be 3 finite numbers, got {np.asarray(value).tolist()!r}")
+    return a
+
+
+def _unit_axis(axis) -> np.ndarray:
+    a = _vector3("axis", axis)
     norm = float(np.linalg.norm(a))
     if not norm > 0:
         raise InputError("expected a non-zero `axis`, got [0, 0, 0]")
