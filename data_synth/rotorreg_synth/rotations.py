@@ -87,6 +87,8 @@ def _vector3(name, value):
 
 
 def _unit_axis(axis) -> np.ndarray:
+    if axis is None:
+        raise InputError("expected `axis` to be 3 numbers, got None")
     a = _vector3("axis", axis)
     norm = float(np.linalg.norm(a))
     if not norm > 0:
