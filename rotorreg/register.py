@@ -307,26 +307,33 @@ def _run_method(method, m, single):
     return q, mu1, gap, 0 * mu1, R
 
 
-def _degenerate_reason(P, Q, index) -> str:
+def _degenerate_reason(P, w, index, centred) -> str:
+    """Why the rotation is not determined, in the user's terms (pairs with zero weight do not count)."""
     p = P if index is None else P[index]
+    if w is not None:
+        p = p[np.asarray(w if index is None else w[index]) > 0]
     n = p.shape[0]
-    if n <= 2:
-        return f"only {n} point pair{'s' if n != 1 else ''} (a rotation needs 3 non-collinear points)"
-    pc = p - p.mean(axis=0)
-    sv = np.linalg.svd(pc, compute_uv=False)
+    weighted = " with non-zero weight" if w is not None else ""
+    if centred:
+        if n <= 2:
+            return (f"only {n} point pair{'s' if n != 1 else ''}{weighted} "
+                    "(a rotation needs 3 non-collinear points)")
+        p = p - p.mean(axis=0)
+    sv = np.linalg.svd(p, compute_uv=False) if n else np.zeros(1)
     if sv[0] == 0:
-        return "all source points coincide"
-    if sv[1] <= 1e-7 * sv[0]:
-        return "the source points are collinear"
+        return "all source points coincide" if centred else "every source vector is zero"
+    if len(sv) < 2 or sv[1] <= 1e-7 * sv[0]:
+        return "the source points are collinear" if centred else \
+            "the source vectors are parallel (a rotation needs two non-parallel vectors)"
     return "several rotations fit equally well (a symmetric point set, e.g. target = −source)"
 
 
-def _check_degeneracy(gap, allow, P, Q, single):
+def _check_degeneracy(gap, allow, P, w, single, centred):
     if allow or (gap >= DEGENERATE_BELOW if single else not (np.asarray(gap) < DEGENERATE_BELOW).any()):
         return
     bad = np.asarray(gap) < DEGENERATE_BELOW
     if single:
-        reason = (f"the rotation is not determined by the data: {_degenerate_reason(P, Q, None)} "
+        reason = (f"the rotation is not determined by the data: {_degenerate_reason(P, w, None, centred)} "
                   f"(degeneracy g_H = {float(gap):.3g} < {DEGENERATE_BELOW:g})")
         err = DegenerateError(f"{reason}; pass allow_degenerate=True to get one optimal rotation",
                               degeneracy=float(gap))
@@ -334,7 +341,7 @@ def _check_degeneracy(gap, allow, P, Q, single):
         index = _first_index(bad)
         idx = (index,) if isinstance(index, int) else index
         reason = (f"the rotation is not determined by the data for {int(bad.sum())} of {bad.size} batch members; "
-                  f"the first is member {index}: {_degenerate_reason(P, Q, idx)} "
+                  f"the first is member {index}: {_degenerate_reason(P, w, idx, centred)} "
                   f"(g_H = {float(np.asarray(gap)[idx]):.3g} < {DEGENERATE_BELOW:g})")
         err = DegenerateError(f"{reason}; pass allow_degenerate=True to get one optimal rotation",
                               degeneracy=np.asarray(gap), index=index)
@@ -493,7 +500,7 @@ def estimate_rotation(source, target, weights=None, *, method="rotor", allow_deg
     single = P.ndim == 2
     m = _moments(P, Q, w, centre=False)
     q, _mu1, gap, its, R = _run_method(method, m, single)
-    _check_degeneracy(gap, allow_degenerate, P, Q, single)
+    _check_degeneracy(gap, allow_degenerate, P, w, single, centred=False)
     iterations = int(its) if single else np.asarray(its, dtype=np.int64)
     return RotationEstimate(_quaternion_array(q, single), R, gap, iterations, method)
 
@@ -639,7 +646,8 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
 
         res, inliers, threshold, iterations = robust_register(
             P, Q, w, kernel=robust, inlier_threshold=inlier_threshold, scale=scale, method=method)
-        _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], Q[inliers], True)
+        _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], None if w is None else w[inliers], True,
+                          centred=True)
         res.inliers = inliers
         res.robust = {"kernel": robust, "threshold": threshold, "iterations": int(iterations),
                       "inliers": int(inliers.sum())}
@@ -649,7 +657,7 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
     single = P.ndim == 2
     m = _moments(P, Q, w, centre=True)
     q, mu1, gap, its, R = _run_method(method, m, single)
-    _check_degeneracy(gap, allow_degenerate, P, Q, single)
+    _check_degeneracy(gap, allow_degenerate, P, w, single, centred=True)
     R = _rotation_matrix(q, single, R)
     if scale:
         spp = np.asarray(m.spp, dtype=np.float64)

@@ -23,7 +23,8 @@ NEWTON_CAP = 60
 _EPS = 2.0**-52
 _SHIFT0 = 2.0**-44  # initial Cholesky shift above μ1, relative to ‖B‖_F
 _SHIFT_GROWTH = 16.0
-_SHIFT_TRIES = 12
+_SHIFT_TRIES = 14           # 2⁻⁴⁴·16¹³ = 256: the last shift is above √3‖B‖_F ≥ μ1 from any start ≥ −μ1
+_INV_SQRT3 = 0.5773502691896258
 #: Below this gap the deflated-cubic estimate of g_H is replaced by symmetric eigenvalues.
 _GAP_RECHECK = 1e-4
 #: Batches are processed in chunks of this many problems (cache-sized temporaries).
@@ -164,13 +165,15 @@ def _horner(coeffs, x):
     return (((x + a) * x + b) * x + c) * x + d, ((4.0 * x + 3.0 * a) * x + 2.0 * b) * x + c
 
 
-def _newton_down(coeffs, x, tol, ops, _cap=NEWTON_CAP):
+def _newton_down(coeffs, x, tol, ops, lo, _cap=NEWTON_CAP):
     """Largest root of a monic polynomial with real roots, by Newton from an upper bound ``x``.
 
     Right of its largest root such a polynomial is increasing and convex, so the iterates decrease
     monotonically (paper §5, Algorithm 1 lines 10–13). We stop when a step is at most ``tol``
     (scale-invariant), is not positive or not finite, or after ``NEWTON_CAP`` steps: every call is
-    bounded. Returns ``(root, derivative there, iterations)``.
+    bounded. No iterate goes below ``lo``, a lower bound of the root: at a double root (collinear
+    points) ``p`` and ``p'`` are both rounding noise and one step could otherwise land anywhere below.
+    Returns ``(root, derivative there, iterations)``.
     """
     if ops is _ScalarOps:               # one problem: a plain float loop, no masks
         iterations = 0
@@ -182,7 +185,7 @@ def _newton_down(coeffs, x, tol, ops, _cap=NEWTON_CAP):
             step = p / dp
             if not step > tol:
                 break
-            x -= step
+            x = max(x - step, lo)
             iterations += 1
         return x, dp, iterations
     # A batch: all members step together while most are moving; once fewer than a quarter are, the
@@ -196,13 +199,13 @@ def _newton_down(coeffs, x, tol, ops, _cap=NEWTON_CAP):
         n_active = np.count_nonzero(active)
         if n_active == 0:
             return x, dp, iterations
-        x = np.where(active, x - step, x)
+        x = np.where(active, np.maximum(x - step, lo), x)
         iterations += active
         if 4 * n_active < x.size:
             idx = np.nonzero(active)
             sub = [np.broadcast_to(c, x.shape)[idx] for c in coeffs]
             xs, _, its = _newton_down(sub, x[idx], np.broadcast_to(tol, x.shape)[idx], ops,
-                                      _cap=_cap - count - 1)
+                                      np.broadcast_to(lo, x.shape)[idx], _cap=_cap - count - 1)
             x[idx] = xs
             iterations[idx] += its
             return x, _horner(coeffs, x)[1], iterations
@@ -274,7 +277,8 @@ def _top_eigenvector(n, mu, fro, ops):
     Inverse iteration with the Cholesky factor of ``A = m·I − N`` for a shift ``m`` just above μ1:
 
     1. ``m = mu + δ`` with ``δ = 2⁻⁴⁴‖B‖_F``, raised 16-fold while a pivot is not positive (``mu`` may be
-       below μ1 by rounding — by up to ``ε‖B‖/g_H`` when the top eigenvalues are close).
+       below μ1 by rounding — by up to ``ε‖B‖/g_H`` when the top eigenvalues are close, and down to the
+       lower bound ``‖B‖_F/√3`` at a double root); the last try is above ``√3‖B‖_F ≥ μ1``.
     2. Newton on ``det(mI − N)`` evaluated through the factor (``d/dm log det = tr A⁻¹``, so the step is
        ``1/tr A⁻¹``), from above, while the step exceeds ``2δ``. Unlike the quartic's coefficients, the
        factor is backward stable, so ``m − μ1`` gets down to ~ε‖B‖ even when ``g_H`` is 1e-10: that keeps
@@ -340,7 +344,7 @@ def _second_root(c2, c1, mu1, tol, ops):
         start = min(mu1, -mu1 / 3.0 + math.sqrt(max(spread, 0.0)))
     else:
         start = np.minimum(mu1, -mu1 / 3.0 + np.sqrt(np.maximum(spread, 0.0)))
-    nu, dq, _ = _newton_down((mu1, a1, c1 + mu1 * a1), start, tol, ops)
+    nu, dq, _ = _newton_down((mu1, a1, c1 + mu1 * a1), start, tol, ops, -mu1 / 3.0)
     return (max(nu, -mu1 / 3.0) if ops is _ScalarOps else np.maximum(nu, -mu1 / 3.0)), dq
 
 
@@ -410,7 +414,8 @@ def rotor_from_covariance(b, bound=None):
         hs = ops.ldexp(bound, -e)
         mu = ops.where(hs < mu, hs, mu)
     tol = 4.0 * _EPS * fro
-    mu, _, iterations = _newton_down((0.0, c2, c1, c0), mu, tol, ops)
+    # μ1 ≥ ‖B‖_F/√3: the four eigenvalues sum to 0 and their squares to 4‖B‖_F² (eigenvalues a, a, a, −3a).
+    mu, _, iterations = _newton_down((0.0, c2, c1, c0), mu, tol, ops, _INV_SQRT3 * fro)
     v, ok = _top_eigenvector(n, mu, fro if scalar else np.where(zero, 1.0, fro), ops)
     mu1 = _rayleigh(n, v)
     mu2, dq2 = _second_root(c2, c1, mu1, tol, ops)

@@ -767,6 +767,84 @@ def test_degenerate_batch_member(lead, bad):
     assert O.rot_error(est.matrix[good], R[good]).max() <= MAX_ERR
 
 
+def _collinear_pairs(rng, count, n_range=(2, 8)):
+    """Exactly collinear sources (2–7 points on a random line: picked landmarks, a straight segment)
+    and rigidly moved, optionally noisy, targets."""
+    out = []
+    for k in range(count):
+        n = int(rng.integers(*n_range))
+        P = rng.normal(size=3) + rng.normal(size=n)[:, None] * rng.normal(size=3)
+        R = O.quat_to_matrix(O.random_quaternions(rng, 1)[0])
+        Q = P @ R.T + rng.normal(size=3)
+        if k % 3 == 0:
+            Q = Q + 1e-3 * rng.normal(size=Q.shape)
+        out.append((P, Q))
+    return out
+
+
+def test_collinear_data_is_degenerate_not_an_estimation_failure():
+    """Guards the collinear regression: about 4% of exactly collinear sets raised EstimationError
+    ("non-finite data?") because Newton started on a double root of the quartic and jumped below μ1,
+    and the Cholesky shift could not climb back. Every one must be a DegenerateError naming collinear
+    points (or too few pairs), and allow_degenerate=True must return an optimal rotation."""
+    rng = _rng(61)
+    failures = []
+    for P, Q in _collinear_pairs(rng, 1500):
+        with pytest.raises(DegenerateError) as info:
+            rotorreg.register(P, Q)
+        assert "collinear" in str(info.value) or "point pair" in str(info.value)
+        try:
+            res = rotorreg.register(P, Q, allow_degenerate=True)
+        except RotorregError as exc:      # pragma: no cover - the regression
+            failures.append(repr(exc))
+            continue
+        Pc, Qc = P - P.mean(axis=0), Q - Q.mean(axis=0)
+        mine, ref = O.wahba_residual(Pc, Qc, res.rotation), O.wahba_residual(Pc, Qc, O.kabsch(Pc, Qc))
+        assert mine == pytest.approx(ref, rel=1e-9, abs=1e-12 * (np.sum(Pc * Pc) + np.sum(Qc * Qc)))
+    assert not failures, f"{len(failures)} of 1500 failed, e.g. {failures[:2]}"
+
+
+def test_collinear_batch_and_wahba_vectors_are_degenerate():
+    """Guards the batched path and estimate_rotation on the same family: one vector pair and parallel
+    vectors are DegenerateError; allow_degenerate returns proper rotations at the SVD optimum."""
+    rng = _rng(62)
+    pairs = _collinear_pairs(rng, 600, n_range=(5, 6))
+    P = np.stack([p for p, _ in pairs])
+    Q = np.stack([q for _, q in pairs])
+    with pytest.raises(DegenerateError):
+        rotorreg.register(P, Q)
+    res = rotorreg.register(P, Q, allow_degenerate=True)
+    assert (np.asarray(res.degeneracy) < 1e-10).all()
+    for i in range(0, 600, 37):
+        Pc, Qc = P[i] - P[i].mean(axis=0), Q[i] - Q[i].mean(axis=0)
+        mine, ref = O.wahba_residual(Pc, Qc, res.rotation[i]), O.wahba_residual(Pc, Qc, O.kabsch(Pc, Qc))
+        assert mine == pytest.approx(ref, rel=1e-9, abs=1e-12 * (np.sum(Pc * Pc) + np.sum(Qc * Qc)))
+    for _ in range(300):
+        p, q = rng.normal(size=(1, 3)), rng.normal(size=(1, 3))
+        with pytest.raises(DegenerateError, match="parallel"):
+            estimate_rotation(p, q)
+        est = estimate_rotation(p, q, allow_degenerate=True)
+        assert O.wahba_residual(p, q, est.matrix) == pytest.approx(O.wahba_residual(p, q, O.kabsch(p, q)),
+                                                                   rel=1e-9, abs=1e-13)
+
+
+@pytest.mark.parametrize("weights,expected", [
+    ([0, 0, 0, 1.0, 0, 0], "only 1 point pair with non-zero weight"),
+    ([0, 2.0, 0, 1.0, 0, 0], "only 2 point pairs with non-zero weight"),
+])
+def test_degenerate_reason_counts_weighted_pairs(weights, expected):
+    """Guards the message for one or two non-zero weights: it names the count, not a symmetric set."""
+    P = _rng(63).normal(size=(6, 3))
+    with pytest.raises(DegenerateError, match=expected):
+        rotorreg.register(P, P + 1.0, weights)
+
+
+def test_all_points_identical_is_degenerate():
+    P = np.tile([1.0, 2.0, 3.0], (6, 1))
+    with pytest.raises(DegenerateError, match="coincide"):
+        rotorreg.register(P, P + 5.0)
+
+
 # ==================================================================================================
 # Bad arguments
 # ==================================================================================================
