@@ -223,7 +223,7 @@ class Transform:
         """Write :meth:`to_dict` as JSON, atomically."""
         import json
 
-        from .io import atomic_output
+        from .files import atomic_output
 
         with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
             json.dump(self.to_dict(), fh, indent=2)
@@ -232,7 +232,7 @@ class Transform:
     def save_txt(self, path) -> None:
         """Write the 4×4 matrix as four lines of four ``%.17g`` numbers (``numpy.loadtxt`` and
         CloudCompare's ``-APPLY_TRANS`` read it), atomically."""
-        from .io import atomic_output
+        from .files import atomic_output
 
         with atomic_output(path) as tmp:
             np.savetxt(tmp, self.matrix, fmt="%.17g")

@@ -418,8 +418,8 @@ def test_ctrl_c_records_what_is_done_and_exits_130(tmp_path):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forks workers from the test process")
 def test_a_pair_that_kills_its_worker_gets_an_error_record(tmp_path, monkeypatch):
-    import rotorreg_cli.align as align_module
-    from rotorreg_cli import batch
+    import rotorreg.pipeline as align_module
+    from rotorreg import batch
 
     rng = np.random.default_rng(12)
     manifest, ids = _pairs_manifest(tmp_path, 20, rng)
@@ -489,7 +489,7 @@ def test_jobs_2_gives_the_same_records_as_jobs_1(tmp_path):
 
 
 def test_progress_bar_and_summary_in_process(tmp_path, capsys):
-    from rotorreg_cli.batch import run_batch
+    from rotorreg.batch import run_batch
 
     rng = np.random.default_rng(10)
     manifest, ids = _pairs_manifest(tmp_path, 5, rng)

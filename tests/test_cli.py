@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 import rotorreg
 from rotorreg import io
 
+ROOT = Path(__file__).resolve().parents[1]
 EXE = str(Path(sys.executable).with_name("rotorreg"))
 RERUN = str(Path(sys.executable).with_name("rerun"))
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -65,7 +66,7 @@ def rotation_error(R):
 
 def test_help_lists_commands_and_exit_codes():
     proc = run("--help", check_rc=0)
-    for word in ("align", "batch", "apply", "synth", "demo", "bench", "Exit codes"):
+    for word in ("align", "batch", "apply", "synth", "demo", "Exit codes"):
         assert word in proc.stdout
     proc = run("align", "--help", check_rc=0)
     assert "Exit codes" in proc.stdout and "3  the rotation is not determined" in proc.stdout
@@ -380,7 +381,7 @@ def test_debug_shows_traceback(pair, tmp_path):
 
 
 def test_everything_but_bench_works_without_open3d(pair, tmp_path):
-    """Guards the promise that open3d is needed only by `rotorreg bench`: with an open3d that fails to
+    """Guards the promise that open3d is needed only by the benchmarks: with an open3d that fails to
     import (as on a machine without libusb), align, apply and the recording still work."""
     shadow = tmp_path / "shadow"
     shadow.mkdir()
@@ -391,6 +392,7 @@ def test_everything_but_bench_works_without_open3d(pair, tmp_path):
     assert proc.returncode == 0, proc.stderr
     proc = subprocess.run([sys.executable, "-c", "import open3d"], capture_output=True, text=True, env=env)
     assert "libusb" in proc.stderr                       # the shadow really is in the way
-    code = "from rotorreg_cli.bench import _open3d; print(_open3d())"
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    code = "from bench import _open3d; print(_open3d())"
+    bench_env = dict(env, PYTHONPATH=os.pathsep.join([str(shadow), str(ROOT / "benchmarks")]))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=bench_env, timeout=300)
     assert proc.stdout.strip() == "None" and "apt-get install libusb-1.0-0" in proc.stderr

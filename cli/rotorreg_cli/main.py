@@ -81,7 +81,7 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
     Points pair by index (same vertex order and count) unless --correspondences is given.
     Meshes contribute their vertices; faces are kept for --aligned and --rerun.
     """
-    from .align import align_files, format_summary
+    from rotorreg.pipeline import align_files, format_summary
 
     report = align_files(
         source,
@@ -137,7 +137,7 @@ def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_th
     with the message and the exit code align would have given. --resume keeps earlier records
     (errors included) and runs only the pairs that have none.
     """
-    from .batch import run_batch
+    from rotorreg.batch import run_batch
 
     summary = run_batch(
         manifest,
@@ -163,7 +163,7 @@ def apply(transform, input_path, output, invert):
 
     Writes OUTPUT (format by extension) with the same point order and faces, atomically.
     """
-    from .align import apply_file
+    from rotorreg.pipeline import apply_file
 
     click.echo(apply_file(transform, input_path, output, invert=invert))
 
@@ -205,17 +205,6 @@ def demo(outdir):
     from .synth import demo_command
 
     click.echo(demo_command(outdir))
-
-
-@cli.command()
-@click.option("--quick", is_flag=True, help="Fewer sizes and repetitions (a smoke run, not for the README).")
-@click.option("--only", type=click.Choice(["register", "batch", "robust", "cli", "batch-files", "all"]), default="all",
-              show_default=True, help="Which table to measure.")
-def bench(quick, only):
-    """Measure rotorreg against its peers in one run and print times and ratios."""
-    from .bench import run_benchmarks
-
-    run_benchmarks(quick=quick, only=only, echo=click.echo)
 
 
 def main(argv=None) -> int:

@@ -45,7 +45,7 @@ def demo_command(outdir) -> str:
     """Synthesise a torus pair (random rotation, a little noise), align it, report against the truth."""
     import rotorreg_synth
 
-    from .align import align_files, format_summary
+    from rotorreg.pipeline import align_files, format_summary
 
     out = _make_outdir(outdir)
     pair = rotorreg_synth.make_pair("torus", n=5000, rotation="random", noise=1e-3, seed=7)

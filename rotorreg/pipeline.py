@@ -1,4 +1,4 @@
-"""The ``align`` pipeline: files in, transform and outputs out (shared by ``align``, ``demo`` and ``batch``).
+"""The file-to-file pipeline: files in, transform and outputs out (``align``, ``apply``, ``demo``, ``batch``).
 
 Load both files → pair the points (by index or a correspondence file) → check for NaN/Inf →
 ``rotorreg.register`` → write every requested output, all or none, each atomically.
@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-import rotorreg
-from rotorreg import io
-from rotorreg.errors import DegenerateError, InputError, NonFiniteError, UsageError
-from rotorreg.register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW
+from . import __version__, io
+from .errors import DegenerateError, InputError, NonFiniteError, UsageError
+from .files import atomic_output, same_file
+from .register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
+from .transform import Transform
 
 
 @dataclass
@@ -25,17 +26,10 @@ class AlignReport:
     """What an alignment produced: the JSON-ready ``data``, the result, the outputs and any warnings."""
 
     data: dict
-    result: rotorreg.Registration
-    transform: rotorreg.Transform
+    result: Registration
+    transform: Transform
     written: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
-
-
-def _same_file(a: str, b: str) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def check_outputs(inputs: dict, outputs: dict) -> None:
@@ -53,7 +47,7 @@ def check_outputs(inputs: dict, outputs: dict) -> None:
         if Path(path).is_dir():
             raise UsageError(f"{opt} {path}: is a directory, expected a file path")
         for in_opt, in_path in inputs.items():
-            if in_path is not None and _same_file(path, in_path):
+            if in_path is not None and same_file(path, in_path):
                 raise UsageError(f"{opt} {path}: is the {in_opt} input file; rotorreg never writes over an input")
         real = os.path.realpath(path)
         if real in seen:
@@ -189,7 +183,7 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
                                 drop_invalid=drop_invalid)
     try:
-        res = rotorreg.register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
+        res = register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
                                 robust=robust, inlier_threshold=inlier_threshold)
     except NonFiniteError as exc:           # checked inside register at no extra pass; name the file here
         raise nonfinite_error(src, tgt, P, Q, info) from exc
@@ -218,7 +212,7 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
     data["target"] = {"path": str(target), "points": int(len(tgt.points)), "format": tgt.format}
     data["correspondences"] = None if correspondences is None else str(correspondences)
     data["weights"] = None if weights is None else str(weights)
-    data["rotorreg_version"] = rotorreg.__version__
+    data["rotorreg_version"] = __version__
 
     report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
@@ -233,18 +227,18 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
     res = report.result
     with ExitStack() as stack:
         if output is not None:
-            tmp = stack.enter_context(io.atomic_output(output))
+            tmp = stack.enter_context(atomic_output(output))
             with open(tmp, "w", encoding="utf-8") as fh:
                 json.dump(report.data, fh, indent=2)
                 fh.write("\n")
         if matrix_out is not None:
-            tmp = stack.enter_context(io.atomic_output(matrix_out))
+            tmp = stack.enter_context(atomic_output(matrix_out))
             _write_matrix(tmp, report.transform.matrix)
         if aligned is not None:
-            tmp = stack.enter_context(io.atomic_output(aligned))
+            tmp = stack.enter_context(atomic_output(aligned))
             io.save(tmp, res.apply(src.points), src.faces)
         if inliers_out is not None:
-            tmp = stack.enter_context(io.atomic_output(inliers_out))
+            tmp = stack.enter_context(atomic_output(inliers_out))
             with open(tmp, "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
                 n = len(res.inliers)
@@ -252,9 +246,9 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                 for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
-            from rotorreg.recording import log_alignment, open_recording
+            from .recording import log_alignment, open_recording
 
-            tmp = stack.enter_context(io.atomic_output(rerun))
+            tmp = stack.enter_context(atomic_output(rerun))
             faces_ok = info["identity"]
             summary = format_summary(report)
             with open_recording(str(tmp)) as rec:
@@ -271,7 +265,7 @@ def apply_file(transform, input_path, output, *, invert=False) -> str:
     if Path(output).suffix.lower() not in io.SAVE_SUFFIXES:
         raise UsageError(f"OUTPUT {output}: unsupported format {Path(output).suffix!r}, "
                          f"expected one of {', '.join(io.SAVE_SUFFIXES)}")
-    T = rotorreg.Transform.load(transform)
+    T = Transform.load(transform)
     if invert:
         T = T.inverse()
     geom = io.load(input_path)

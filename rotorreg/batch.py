@@ -1,4 +1,4 @@
-"""``rotorreg batch``: align every pair of a manifest, one JSON Lines record per pair, nothing lost.
+"""Batch alignment: align every pair of a manifest, one JSON Lines record per pair, nothing lost.
 
 Manifest
     CSV with a header (columns in any order; ``,``, tab or ``;`` separated, chosen from the header
@@ -23,7 +23,7 @@ Workers
     one BLAS thread (``OPENBLAS_NUM_THREADS=1`` etc. unless set). Start method: ``fork`` on Linux
     when this process is still single-threaded and has not imported numpy, which is the case for the
     ``rotorreg batch`` command (the parent only parses, dispatches and writes; it never loads numpy);
-    otherwise ``forkserver``, started early and pre-importing :mod:`rotorreg_cli.align`, so workers
+    otherwise ``forkserver``, started early and pre-importing :mod:`rotorreg.pipeline`, so workers
     are forked from a clean single-threaded server rather than from a process whose BLAS thread pool
     is running; ``spawn`` where neither exists. ``ROTORREG_BATCH_START_METHOD`` forces one (tests,
     benchmarks). Pairs are sent in chunks sized on the fly from the measured time per pair (about
@@ -47,6 +47,8 @@ import time
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+
+from .files import same_file
 
 __all__ = ["BatchSummary", "read_manifest", "run_batch", "FIELDS", "REQUIRED_FIELDS"]
 
@@ -292,15 +294,8 @@ def _check_results_path(results, manifest):
     folder = os.path.dirname(os.path.abspath(results))
     if not os.path.isdir(folder):
         raise _errors().UsageError(f"--output {results}: the folder {os.path.dirname(results) or '.'!r} does not exist")
-    if _same_file(results, manifest):
+    if same_file(results, manifest):
         raise _errors().UsageError(f"--output {results}: is the manifest; rotorreg never writes over an input")
-
-
-def _same_file(a, b) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def _check_results_against_pairs(results, pairs):
@@ -446,7 +441,7 @@ def _align_pair(pair, options):
     from rotorreg.errors import RotorregError
 
     try:
-        from .align import align_files
+        from .pipeline import align_files
 
         report = align_files(
             pair["source"], pair["target"],
@@ -604,7 +599,7 @@ def _mp_context(method=None):
     except ValueError:
         ctx = multiprocessing.get_context("spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["rotorreg_cli.align"])
+        ctx.set_forkserver_preload(["rotorreg.pipeline"])
     return ctx
 
 
@@ -749,7 +744,7 @@ def _run_pool(todo, options, jobs, tally, method):
 def run_batch(manifest, results, *, jobs=None, resume=False, options, progress=False) -> BatchSummary:
     """Align every pair of ``manifest``, appending one JSON record per pair to ``results``.
 
-    ``options`` are keyword arguments of :func:`rotorreg_cli.align.align_files` shared by all pairs
+    ``options`` are keyword arguments of :func:`rotorreg.pipeline.align_files` shared by all pairs
     (method, scale, robust, inlier_threshold, invert, drop_invalid, allow_degenerate). Returns a
     :class:`BatchSummary`. Raises :class:`~rotorreg.errors.FileError` for a bad manifest (exit 1)
     and :class:`~rotorreg.errors.UsageError` for a results path that names an input (exit 2), before

@@ -1,4 +1,6 @@
-"""``rotorreg bench``: rotorreg against its peers, measured side by side in one run.
+"""rotorreg against its peers, measured side by side in one run: ``python benchmarks/bench.py [--only ...]``.
+
+Needs the ``bench`` extra (``pip install -e ".[bench]"``: scipy, open3d).
 
 Times are the best of several repeats (the minimum is the least noisy estimate on a shared machine);
 ratios are rotorreg's time over the peer's, so < 1 means rotorreg is faster. Nothing here asserts.
@@ -290,6 +292,7 @@ def bench_cli(echo, quick=False):
     import rotorreg_cli
     import rotorreg_synth
 
+
     for pkg in (rotorreg, rotorreg_cli, rotorreg_synth):
         compileall.compile_dir(str(Path(pkg.__file__).parent), quiet=1)
     t_help, _ = _best_child([exe, "--help"], repeat=7)
@@ -352,6 +355,29 @@ def run_benchmarks(quick=False, only="all", echo=print):
     if only in ("cli", "all"):
         bench_cli(echo, quick)
     if only in ("batch-files", "all"):
-        from .bench_batch import bench_batch_files
+        from bench_batch import bench_batch_files
 
         bench_batch_files(echo, quick)
+
+
+TABLES = ("register", "batch", "robust", "cli", "batch-files", "all")
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer sizes and repetitions (a smoke run)")
+    parser.add_argument("--only", choices=TABLES, default="all", help="which table to measure")
+    args = parser.parse_args(argv)
+    try:
+        import scipy  # noqa: F401 - the peers of the benchmark
+    except ImportError:
+        print("benchmarks/bench.py needs the bench extra: pip install -e '.[bench]' (scipy, open3d)", file=sys.stderr)
+        return 2
+    run_benchmarks(quick=args.quick, only=args.only)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
