@@ -586,7 +586,7 @@ def _start_method() -> str:
         return START_METHOD
     methods = multiprocessing.get_all_start_methods()
     if ("fork" in methods and sys.platform.startswith("linux") and threading.active_count() == 1
-            and not any(m in sys.modules for m in ("numpy", "rotorreg.register", "trimesh", "open3d", "rerun"))):
+            and not any(m in sys.modules for m in ("numpy", "rotorreg.registration", "trimesh", "open3d", "rerun"))):
         return "fork"
     return "forkserver" if "forkserver" in methods else "spawn"
 

@@ -17,7 +17,7 @@ import numpy as np
 from . import __version__, io
 from .errors import DegenerateError, InputError, NonFiniteError, UsageError
 from .files import atomic_output, same_file
-from .register import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
+from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
 from .transform import Transform
 
 

@@ -18,24 +18,31 @@ fewer than half of the pairs are outliers. Everything is deterministic.
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Callable, NamedTuple
 
 from .errors import InputError
 
-__all__ = ["KERNELS", "robust_register"]
+__all__ = ["Kernel", "KERNELS", "robust_fit"]
 
-KERNELS = ("huber", "cauchy", "tls")
 _MAX_ITERATIONS = 200
 _GNC_FACTOR = 1.4
 
 
-def _weights(kernel, r, c, mu):
-    if kernel == "huber":
-        with np.errstate(divide="ignore"):
-            return np.where(r <= c, 1.0, c / np.maximum(r, 1e-300))
-    if kernel == "cauchy":
-        return 1.0 / (1.0 + (r / c) ** 2)
-    # GNC-TLS weights (Yang et al. 2020, eq. 14)
+def _huber(r, c, mu):
+    import numpy as np
+
+    with np.errstate(divide="ignore"):
+        return np.where(r <= c, 1.0, c / np.maximum(r, 1e-300))
+
+
+def _cauchy(r, c, mu):
+    return 1.0 / (1.0 + (r / c) ** 2)
+
+
+def _tls(r, c, mu):
+    """GNC-TLS weights (Yang et al. 2020, eq. 14) at the surrogate parameter ``mu``."""
+    import numpy as np
+
     r2, c2 = r * r, c * c
     lo, hi = mu / (mu + 1.0) * c2, (mu + 1.0) / mu * c2
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -43,72 +50,90 @@ def _weights(kernel, r, c, mu):
     return np.where(r2 <= lo, 1.0, np.where(r2 >= hi, 0.0, np.clip(mid, 0.0, 1.0)))
 
 
-def _fit(P, Q, w, scale, method):
-    from .register import register
+class Kernel(NamedTuple):
+    """An entry of :data:`KERNELS`: a one-line ``summary``, the IRLS weight function
+    ``weights(residuals, threshold, mu)`` and whether it is run by graduated non-convexity (``gnc``)."""
 
-    return register(P, Q, w, scale=scale, method=method, allow_degenerate=True)
+    summary: str
+    weights: Callable
+    gnc: bool = False
 
 
-def _irls(P, Q, w_user, kernel, c, scale, method, res):
+#: The robust kernels behind ``robust=`` (``rotorreg align --robust`` reads this table).
+KERNELS: dict[str, Kernel] = {
+    "huber": Kernel("w = min(1, c/r), convex, bounded influence", _huber),
+    "cauchy": Kernel("w = 1/(1 + (r/c)^2), redescending", _cauchy),
+    "tls": Kernel("truncated least squares by graduated non-convexity", _tls, gnc=True),
+}
+
+
+def _irls(fit, w_user, kernel, c, res):
     """IRLS (and GNC for TLS) from the fit ``res``; returns ``(result, weights, iterations)``."""
+    import numpy as np
+
+    spec = KERNELS[kernel]
     r = res.residuals
     mu = None
-    if kernel == "tls":
+    if spec.gnc:
         rmax2 = float(np.max(r)) ** 2
         mu = max(c * c / max(2.0 * rmax2 - c * c, 1e-300), 1e-6) if rmax2 > c * c else 1e12
     w = None
     iterations = 0
     for iterations in range(1, _MAX_ITERATIONS + 1):
-        w_new = _weights(kernel, r, c, mu)
+        w_new = spec.weights(r, c, mu)
         if w_user is not None:
             w_new = w_new * w_user
         if not (w_new > 0).sum() >= 3:
             break                                  # too few points left to determine a rotation
         converged = w is not None and np.max(np.abs(w_new - w)) < 1e-9
         w = w_new
-        if converged and (kernel != "tls" or mu >= 1e6 or np.all((w == 0) | (w == 1))):
+        if converged and (not spec.gnc or mu >= 1e6 or np.all((w == 0) | (w == 1))):
             break
-        res = _fit(P, Q, w, scale, method)
+        res = fit(w)
         r = res.residuals
-        if kernel == "tls":
+        if spec.gnc:
             mu *= _GNC_FACTOR
     return res, w, iterations
 
 
-def robust_register(P, Q, w_user=None, *, kernel="tls", inlier_threshold=None, scale=False, method="rotor"):
-    """Robust registration of corresponding points (see the module docstring).
+def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=None):
+    """Robust registration by IRLS around a weighted least-squares solver (see the module docstring).
 
-    Returns ``(result, inliers (N,) bool, threshold, iterations)``; ``result`` is the
-    :class:`~rotorreg.Registration` of the last weighted fit.
+    ``fit(weights)`` returns the :class:`~rotorreg.Registration` of the weighted problem on arrays the
+    caller has validated (``weights`` ``None`` or ``(N,)``), degenerate or not; ``shape`` is the data's
+    shape, checked to be one problem ``(N, 3)``. Returns ``(result, inliers (N,) bool, threshold,
+    iterations)``; ``result`` is the fit with the last weights.
     """
+    import numpy as np
+
     if kernel not in KERNELS:
         raise InputError(f"expected `robust` to be one of {', '.join(KERNELS)}, got {kernel!r}")
     if inlier_threshold is not None and not (np.isfinite(inlier_threshold) and inlier_threshold > 0):
         raise InputError(f"expected `inlier_threshold` to be a positive number, got {inlier_threshold!r}")
-    if P.ndim != 2:
-        raise InputError(f"robust registration takes one problem of shape (N, 3), got {P.shape}")
-    res = _fit(P, Q, w_user, scale, method)
+    if shape is not None and len(shape) != 2:
+        raise InputError(f"robust registration takes one problem of shape (N, 3), got {tuple(shape)}")
+    res = fit(w_user)
     total = 0
     if inlier_threshold is not None:
         c = float(inlier_threshold)
-        res, w, total = _irls(P, Q, w_user, kernel, c, scale, method, res)
+        res, w, total = _irls(fit, w_user, kernel, c, res)
     else:
         r = res.residuals
         c = float(np.median(r)) or float(np.max(r)) or 1.0
         for _ in range(10):
-            res, w, its = _irls(P, Q, w_user, "tls", c, scale, method, res)
+            res, w, its = _irls(fit, w_user, "tls", c, res)
             total += its
             r = res.residuals
             passing = r[r <= c]
             c_new = 3.0 * 1.4826 * float(np.median(passing)) if passing.size >= 3 else c
             if c_new <= 0:
-                c_new = float(np.finfo(float).eps) * (1.0 + float(np.max(np.abs(Q))))
+                c_new = float(np.finfo(float).eps) * (1.0 + float(np.max(np.abs(res._target))))
             settled = abs(c_new - c) <= 0.05 * c
             c = c_new
             if settled:
                 break
         if kernel != "tls":
-            res, w, its = _irls(P, Q, w_user, kernel, c, scale, method, res)
+            res, w, its = _irls(fit, w_user, kernel, c, res)
             total += its
     inliers = res.residuals <= c
     return res, inliers, c, total

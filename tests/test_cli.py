@@ -72,14 +72,20 @@ def test_help_lists_commands_and_exit_codes():
     assert "Exit codes" in proc.stdout and "3  the rotation is not determined" in proc.stdout
 
 
-def test_help_imports_no_numpy_and_cli_methods_match_library():
-    """Guards the instant --help: the command module must load click alone."""
+def test_help_imports_no_numpy_and_cli_choices_come_from_the_tables():
+    """Guards the instant --help: the command module loads click and rotorreg's light tables, no numpy;
+    the --method and --robust choices are the library's tables, for align and batch alike."""
     code = ("import sys; import rotorreg_cli.main as m; "
-            "bad = [k for k in ('numpy', 'rotorreg', 'open3d', 'rerun', 'trimesh') if k in sys.modules]; "
-            "print(bad); print(list(m.METHODS))")
+            "bad = [k for k in ('numpy', 'rotorreg.registration', 'open3d', 'rerun', 'trimesh', 'click.testing') "
+            "if k in sys.modules]; print(bad); "
+            "print([[list(p.type.choices) for p in c.params if p.name in ('method', 'robust')] "
+            "for c in (m.cli.commands['align'], m.cli.commands['batch'])])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[0] == "[]"
-    assert out[1] == str(list(rotorreg.METHODS))
+    from rotorreg.estimators import ESTIMATORS
+    from rotorreg.robust import KERNELS
+    assert out[1] == str([[list(ESTIMATORS), list(KERNELS)]] * 2)
+    assert list(ESTIMATORS) == list(rotorreg.METHODS)
 
 
 def test_version():

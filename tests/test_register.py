@@ -601,7 +601,7 @@ def test_chunked_and_gram_moment_paths_agree(monkeypatch, weighted, offset, n):
     against the small-N Gram path and the SVD oracle, for register and estimate_rotation."""
     import importlib
 
-    reg = importlib.import_module("rotorreg.register")
+    reg = importlib.import_module("rotorreg.registration")
     rng = np.random.default_rng(n)
     R = O.quat_to_matrix(O.random_quaternions(rng, 1)[0])
     P = rng.normal(size=(n, 3)) * [3.0, 1.0, 0.5] + offset
@@ -631,7 +631,7 @@ def test_chunked_path_reports_nonfinite_input(monkeypatch):
     """Guards NaN detection in the chunked pass: the first bad row is named."""
     import importlib
 
-    reg = importlib.import_module("rotorreg.register")
+    reg = importlib.import_module("rotorreg.registration")
     monkeypatch.setattr(reg, "_SMALL_N", 0)
     P = np.random.default_rng(0).normal(size=(30_000, 3))
     Q = P.copy()

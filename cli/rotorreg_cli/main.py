@@ -11,9 +11,9 @@ import sys
 
 import click
 
-# Kept in step with rotorreg.METHODS (a test checks); spelled out so --help needs no numpy.
-METHODS = ("rotor", "paper", "svd", "horn")
-ROBUST_KERNELS = ("huber", "cauchy", "tls")
+# The tables of estimators and robust kernels import no numpy: --help stays instant.
+from rotorreg.estimators import ESTIMATORS
+from rotorreg.robust import KERNELS
 
 EXIT_CODES = """\b
 Exit codes:
@@ -46,6 +46,36 @@ def cli(debug):
     """
 
 
+def _choices(table) -> str:
+    return "; ".join(f"{name}: {entry.summary}" for name, entry in table.items())
+
+
+#: The estimation options of `align` and `batch`, declared once: (param_decls, click attrs).
+ESTIMATION_OPTIONS = [
+    (("--scale",), dict(is_flag=True, help="Also estimate a uniform scale (similarity transform).")),
+    (("--method",), dict(type=click.Choice(list(ESTIMATORS)), default="rotor", show_default=True,
+                         help=f"Rotation estimator ({_choices(ESTIMATORS)}).")),
+    (("--invert",), dict(is_flag=True, help="Write T_source_target (maps target into source) instead.")),
+    (("--drop-invalid",), dict(is_flag=True, help="Drop pairs with NaN or Inf coordinates (and report how many).")),
+    (("--allow-degenerate",), dict(is_flag=True, help="When the rotation is not determined by the data, "
+                                                      "return one optimal rotation (exit 0).")),
+    (("--robust",), dict(type=click.Choice(list(KERNELS)),
+                         help=f"Outlier-robust IRLS with this kernel ({_choices(KERNELS)}).")),
+    (("--inlier-threshold",), dict(type=click.FloatRange(min=0, min_open=True),
+                                   help="Residual above which a pair is an outlier, in the data's units "
+                                        "(default: estimated).")),
+]
+#: The keyword names of those options, as rotorreg.align_files takes them.
+ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold")
+
+
+def estimation_options(fn):
+    """Add the shared estimation options to a command (in the order of ESTIMATION_OPTIONS)."""
+    for decls, attrs in reversed(ESTIMATION_OPTIONS):
+        fn = click.option(*decls, **attrs)(fn)
+    return fn
+
+
 @cli.command(epilog=EXIT_CODES)
 @click.argument("source", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("target", type=click.Path(dir_okay=False, path_type=str))
@@ -61,21 +91,11 @@ def cli(debug):
               help="Pairs 'source_index target_index [weight]' (0-based; text or .npy). "
                    "Default: pair by index.")
 @click.option("-w", "--weights", type=click.Path(dir_okay=False), help="One non-negative weight per pair.")
-@click.option("--scale", is_flag=True, help="Also estimate a uniform scale (similarity transform).")
-@click.option("--method", type=click.Choice(METHODS), default="rotor", show_default=True,
-              help="Rotation estimator: rotor (singularity-free), paper (Algorithm 1 as published), svd, horn.")
-@click.option("--invert", is_flag=True, help="Write T_source_target (maps target into source) instead.")
-@click.option("--drop-invalid", is_flag=True, help="Drop pairs with NaN or Inf coordinates (and report how many).")
-@click.option("--allow-degenerate", is_flag=True,
-              help="When the rotation is not determined by the data, return one optimal rotation (exit 0).")
-@click.option("--robust", type=click.Choice(ROBUST_KERNELS),
-              help="Outlier-robust IRLS with this kernel (tls: truncated least squares by graduated non-convexity).")
-@click.option("--inlier-threshold", type=click.FloatRange(min=0, min_open=True),
-              help="Residual above which a pair is an outlier, in the data's units (default: estimated).")
+@estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, correspondences, weights,
-          scale, method, invert, drop_invalid, allow_degenerate, robust, inlier_threshold, inliers_out):
+          inliers_out, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -92,14 +112,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         rerun=rerun_path,
         correspondences=correspondences,
         weights=weights,
-        scale=scale,
-        method=method,
-        invert=invert,
-        drop_invalid=drop_invalid,
-        allow_degenerate=allow_degenerate,
-        robust=robust,
-        inlier_threshold=inlier_threshold,
         inliers_out=inliers_out,
+        **estimation,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)
@@ -118,16 +132,9 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
               help="Parallel worker processes [default: the number of cores].")
 @click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
-@click.option("--method", type=click.Choice(METHODS), default="rotor", show_default=True, help="As for align.")
-@click.option("--scale", is_flag=True, help="As for align.")
-@click.option("--robust", type=click.Choice(ROBUST_KERNELS), help="As for align.")
-@click.option("--inlier-threshold", type=click.FloatRange(min=0, min_open=True), help="As for align.")
-@click.option("--invert", is_flag=True, help="As for align.")
-@click.option("--drop-invalid", is_flag=True, help="As for align.")
-@click.option("--allow-degenerate", is_flag=True, help="As for align.")
+@estimation_options
 @click.pass_context
-def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_threshold, invert, drop_invalid,
-          allow_degenerate):
+def batch(ctx, manifest, results, jobs, resume, **estimation):
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
@@ -144,8 +151,7 @@ def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_th
         results,
         jobs=jobs,
         resume=resume,
-        options=dict(method=method, scale=scale, robust=robust, inlier_threshold=inlier_threshold,
-                     invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate),
+        options=estimation,
         progress=sys.stderr.isatty(),
     )
     click.echo(summary.text)

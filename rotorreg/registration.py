@@ -10,9 +10,8 @@ import math
 
 import numpy as np
 
-from . import rotor as _rotor
-from .baselines import horn_from_covariance, svd_from_covariance
-from .errors import DegenerateError, EstimationError, InputError, NonFiniteError
+from .errors import DegenerateError, InputError, NonFiniteError
+from .estimators import ESTIMATORS
 from .transform import Transform, quaternion_to_matrix, rotation_entries
 
 __all__ = [
@@ -25,9 +24,8 @@ __all__ = [
     "register",
 ]
 
-#: The estimators behind ``method=``: the singularity-free default, the paper as published, and two
-#: references (SVD/Kabsch with the reflection fix, Horn's eigenvector by ``eigh``).
-METHODS = ("rotor", "paper", "svd", "horn")
+#: The names of the estimators behind ``method=`` (the table is :data:`rotorreg.estimators.ESTIMATORS`).
+METHODS = tuple(ESTIMATORS)
 #: ``g_H`` below this: the rotation is not determined by the data (NOTES.md).
 DEGENERATE_BELOW = 1e-10
 #: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
@@ -275,36 +273,14 @@ def _moments(P, Q, w, centre):
 
 # --- estimation ----------------------------------------------------------------------------------
 
-def _run_method(method, m, single):
-    """Quaternion (w, x, y, z) arrays/floats, μ1 (in moment units), g_H, iterations, rotation or None."""
-    b = m.b
-    # Cauchy–Schwarz: μ1 ≤ Σ w|p||q| ≤ √(Σw|p|²·Σw|q|²), exact for noise-free data, in any units.
-    bound = math.sqrt(m.spp) * math.sqrt(m.sqq) if single else np.sqrt(m.spp) * np.sqrt(m.sqq)
-    if method == "rotor":
-        q, mu1, gap, its, ok = _rotor.rotor_from_covariance(b, bound)
-        if not (ok if single else np.all(ok)):
-            raise EstimationError("the rotor estimator found no positive-definite shift (non-finite data?)")
-        return q, mu1, gap, its, None
-    if method == "paper":
-        q, mu1, its, ok = _rotor.paper_from_covariance(b, m.spp + m.sqq)
-        if not (ok if single else np.all(ok)):
-            raise EstimationError("method='paper': the sum of the four hyperplane wedges (paper eq. 5.7) is "
-                                  "zero or not finite, so Algorithm 1 gives no rotation for these data")
-        gap = _rotor._gap_from_eigenvalues(_rotor.horn_matrix(b))
-        return q, mu1, (float(gap) if single else gap), its, None
-    B = np.stack(b, axis=-1).reshape(np.shape(b[0]) + (3, 3))
-    if method == "svd":
-        R, qa, mu1, gap = svd_from_covariance(B)
-    elif method == "horn":
-        qa, mu1, gap = horn_from_covariance(B)
-        R = None
-    else:
-        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
-    q = tuple(qa[..., i] for i in range(4))
-    if single:
-        q = tuple(float(v) for v in q)
-        mu1, gap = float(mu1), float(gap)
-    return q, mu1, gap, 0 * mu1, R
+def _run_method(method, m):
+    """The estimator of ``method`` (from :data:`~rotorreg.estimators.ESTIMATORS`) on the moments ``m``."""
+    return ESTIMATORS[method].solve(m.b, m.spp, m.sqq, isinstance(m.spp, float))
+
+
+def _check_method(method):
+    if method not in ESTIMATORS:
+        raise InputError(f"expected `method` to be one of {', '.join(ESTIMATORS)}, got {method!r}")
 
 
 def _degenerate_reason(P, w, index, centred) -> str:
@@ -495,14 +471,12 @@ def estimate_rotation(source, target, weights=None, *, method="rotor", allow_deg
     [0.707106781187, 0.0, 0.0, 0.707106781187]
     """
     P, Q, w = _validate(source, target, weights)
-    if method not in METHODS:
-        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    _check_method(method)
     single = P.ndim == 2
-    m = _moments(P, Q, w, centre=False)
-    q, _mu1, gap, its, R = _run_method(method, m, single)
-    _check_degeneracy(gap, allow_degenerate, P, w, single, centred=False)
-    iterations = int(its) if single else np.asarray(its, dtype=np.int64)
-    return RotationEstimate(_quaternion_array(q, single), R, gap, iterations, method)
+    est = _run_method(method, _moments(P, Q, w, centre=False))
+    _check_degeneracy(est.gap, allow_degenerate, P, w, single, centred=False)
+    iterations = int(est.iterations) if single else np.asarray(est.iterations, dtype=np.int64)
+    return RotationEstimate(_quaternion_array(est.quaternion, single), est.rotation, est.gap, iterations, method)
 
 
 class Registration(Transform):
@@ -639,13 +613,15 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
     (True, True)
     """
     P, Q, w = _validate(source, target, weights)
-    if method not in METHODS:
-        raise InputError(f"expected `method` to be one of {', '.join(METHODS)}, got {method!r}")
+    _check_method(method)
     if robust is not None:
-        from .robust import robust_register
+        from .robust import robust_fit
 
-        res, inliers, threshold, iterations = robust_register(
-            P, Q, w, kernel=robust, inlier_threshold=inlier_threshold, scale=scale, method=method)
+        def fit(weights):
+            return _register_arrays(P, Q, weights, scale, method)
+
+        res, inliers, threshold, iterations = robust_fit(fit, w, kernel=robust, inlier_threshold=inlier_threshold,
+                                                         shape=P.shape)
         _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], None if w is None else w[inliers], True,
                           centred=True)
         res.inliers = inliers
@@ -654,11 +630,18 @@ def register(source, target, weights=None, *, scale=False, method="rotor", allow
         return res
     if inlier_threshold is not None:
         raise InputError("`inlier_threshold` needs `robust` (one of 'huber', 'cauchy', 'tls')")
+    res = _register_arrays(P, Q, w, scale, method)
+    _check_degeneracy(res.degeneracy, allow_degenerate, P, w, P.ndim == 2, centred=True)
+    return res
+
+
+def _register_arrays(P, Q, w, scale, method) -> Registration:
+    """:func:`register` on validated float64 arrays, degenerate or not (the caller decides)."""
     single = P.ndim == 2
     m = _moments(P, Q, w, centre=True)
-    q, mu1, gap, its, R = _run_method(method, m, single)
-    _check_degeneracy(gap, allow_degenerate, P, w, single, centred=True)
-    R = _rotation_matrix(q, single, R)
+    est = _run_method(method, m)
+    q, mu1, gap, its = est.quaternion, est.mu1, est.gap, est.iterations
+    R = _rotation_matrix(q, single, est.rotation)
     if scale:
         spp = np.asarray(m.spp, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
