@@ -9,8 +9,16 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-from .errors import (DegenerateError, DependencyError, EstimationError, FileError, InputError, NonFiniteError,
-                     RotorregError, UsageError)
+from .errors import (
+    DegenerateError,
+    DependencyError,
+    EstimationError,
+    FileError,
+    InputError,
+    NonFiniteError,
+    RotorregError,
+    UsageError,
+)
 
 __version__ = "0.1.0"
 
@@ -28,9 +36,9 @@ _LAZY = {
 }
 
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
-    from .pipeline import AlignReport, align_files, apply_file
-    from .registration import METHODS, Registration, RotationEstimate, estimate_rotation, register
-    from .transform import Transform
+    from .pipeline import AlignReport, align_files, apply_file  # noqa: F401
+    from .registration import METHODS, Registration, RotationEstimate, estimate_rotation, register  # noqa: F401
+    from .transform import Transform  # noqa: F401
 
 __all__ = [
     "__version__",

@@ -11,6 +11,7 @@ import os
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Union
 
 import numpy as np
 
@@ -161,9 +162,15 @@ def format_summary(report: AlignReport) -> str:
     return "\n".join(lines)
 
 
-def align_files(source, target, *, output=None, matrix_out=None, aligned=None, rerun=None, inliers_out=None,
-                correspondences=None, weights=None, scale=False, method="rotor", invert=False,
-                drop_invalid=False, allow_degenerate=False, robust=None, inlier_threshold=None) -> AlignReport:
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+def align_files(source: PathLike, target: PathLike, *, output: PathLike | None = None,
+                matrix_out: PathLike | None = None, aligned: PathLike | None = None, rerun: PathLike | None = None,
+                inliers_out: PathLike | None = None, correspondences: PathLike | None = None,
+                weights: PathLike | None = None, scale: bool = False, method: str = "rotor", invert: bool = False,
+                drop_invalid: bool = False, allow_degenerate: bool = False, robust: str | None = None,
+                inlier_threshold: float | None = None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
@@ -259,7 +266,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
     report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
 
 
-def apply_file(transform, input_path, output, *, invert=False) -> str:
+def apply_file(transform: PathLike, input_path: PathLike, output: PathLike, *, invert: bool = False) -> str:
     """``rotorreg apply``: map a geometry file by a saved transform; returns the line to print."""
     check_outputs({"TRANSFORM": transform, "INPUT": input_path}, {"OUTPUT": output})
     if Path(output).suffix.lower() not in io.SAVE_SUFFIXES:
@@ -271,4 +278,5 @@ def apply_file(transform, input_path, output, *, invert=False) -> str:
     geom = io.load(input_path)
     io.save(output, T.apply(geom.points), geom.faces)
     kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
-    return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {'the inverse of ' if invert else ''}{transform}"
+    inverse = "the inverse of " if invert else ""
+    return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {inverse}{transform}"

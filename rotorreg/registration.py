@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import DegenerateError, InputError, NonFiniteError
 from .estimators import ESTIMATORS
@@ -26,7 +27,7 @@ __all__ = [
 
 #: The names of the estimators behind ``method=`` (the table is :data:`rotorreg.estimators.ESTIMATORS`).
 METHODS = tuple(ESTIMATORS)
-#: ``g_H`` below this: the rotation is not determined by the data (NOTES.md).
+#: ``g_H`` below this: the rotation is not determined by the data (docs/method.md).
 DEGENERATE_BELOW = 1e-10
 #: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
 ILL_CONDITIONED_BELOW = 1e-4
@@ -417,7 +418,8 @@ class RotationEstimate:
         return f"RotationEstimate(method={self.method!r}, quaternion={self.quaternion}, degeneracy={self.degeneracy})"
 
 
-def estimate_rotation(source, target, weights=None, *, method="rotor", allow_degenerate=False) -> RotationEstimate:
+def estimate_rotation(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None, *, method: str = "rotor",
+                      allow_degenerate: bool = False) -> RotationEstimate:
     """The proper rotation minimising ``Σ w |target − R·source|²`` (weighted Wahba problem, no centring).
 
     Parameters
@@ -570,8 +572,9 @@ class Registration(Transform):
         return d
 
 
-def register(source, target, weights=None, *, scale=False, method="rotor", allow_degenerate=False,
-             robust=None, inlier_threshold=None) -> Registration:
+def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None, *, scale: bool = False,
+             method: str = "rotor", allow_degenerate: bool = False, robust: str | None = None,
+             inlier_threshold: float | None = None) -> Registration:
     """Rigid (or, with ``scale=True``, similarity) alignment of corresponding points.
 
     Centres both sets at their weighted centroids ``p̄, q̄``, estimates the rotation of the centred sets

@@ -79,7 +79,8 @@ def _irls(fit, w_user, kernel, c, res):
         mu = max(c * c / max(2.0 * rmax2 - c * c, 1e-300), 1e-6) if rmax2 > c * c else 1e12
     w = None
     iterations = 0
-    for iterations in range(1, _MAX_ITERATIONS + 1):
+    for _ in range(_MAX_ITERATIONS):
+        iterations += 1
         w_new = spec.weights(r, c, mu)
         if w_user is not None:
             w_new = w_new * w_user

@@ -377,7 +377,7 @@ def rotor_from_covariance(b, bound=None):
     -------
     quaternion : tuple of 4 (w, x, y, z), ``w >= 0``, unit; maps p onto q (``q ≈ R p``).
     mu1 : top eigenvalue of ``N(B)``, in the units of ``b`` (``Σ c q·(R p)`` at the optimum).
-    gap : g_H = (μ1 − μ2)/μ1 ∈ [0, 4/3] (NOTES.md), scale-invariant; 0 for ``B = 0``.
+    gap : g_H = (μ1 − μ2)/μ1 ∈ [0, 4/3] (docs/method.md), scale-invariant; 0 for ``B = 0``.
     iterations : Newton steps taken (≤ ``NEWTON_CAP``).
     ok : False where no positive-definite shift was found (non-finite input).
 
@@ -463,7 +463,7 @@ def _in_chunks(fn, b, extra):
     return tuple(out)
 
 
-# --- the paper's Algorithm 1, as published (typos of NOTES.md fixed) ----------------------------------
+# --- the paper's Algorithm 1, as published (typos of docs/method.md fixed) ----------------------------------
 
 def _det3(a, b, c):
     return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
@@ -487,7 +487,7 @@ def _det4_cols(a1, a2, a3, a4):
 def paper_from_covariance(b, s):
     """Algorithm 1 of the paper, as published, on a cross-covariance ``b`` and ``S = Σ c(|p|²+|q|²)``.
 
-    Typos fixed (NOTES.md): line 9 defines ``m_4``; 0-based ``B`` indices; the result is read as
+    Typos fixed (docs/method.md): line 9 defines ``m_4``; 0-based ``B`` indices; the result is read as
     ``(w, x, y, z)``; Newton starts at ``λ0 = S`` (line 10's ``7S − 3Tr(B)`` is a leftover) and, unlike
     the authors' absolute ``|Δλ| < 1e-5`` test with no cap, stops on a scale-aware tolerance or after
     ``NEWTON_CAP`` steps, so it never hangs. Kept as published: no rescaling, and the eigenvector is the

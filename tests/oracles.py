@@ -20,7 +20,7 @@ EPS = np.finfo(np.float64).eps
 # The paper's singular family: rotations whose quaternion satisfies s·q = 0 with s = (1, −1, 1, −1).
 SINGULAR_S = np.array([1.0, -1.0, 1.0, -1.0])
 
-# Named members of that family (axis, angle in degrees), from NOTES.md.
+# Named members of that family (axis, angle in degrees), from docs/method.md.
 NAMED_SINGULAR = [
     ((1.0, 0.0, 0.0), 90.0),
     ((0.0, -1.0, 0.0), 90.0),

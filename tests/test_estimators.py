@@ -13,6 +13,7 @@ import time
 import warnings
 
 import numpy as np
+import oracles as O
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -20,8 +21,6 @@ from hypothesis import strategies as st
 import rotorreg
 from rotorreg import DegenerateError, EstimationError, InputError, RotorregError, estimate_rotation
 from rotorreg.rotor import NEWTON_CAP
-
-import oracles as O
 
 EPS = O.EPS
 #: The acceptance bound for any noise-free rotation.

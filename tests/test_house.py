@@ -67,19 +67,20 @@ def test_no_import_circle_inside_the_library():
             # `from . import x` inside package p names p and p.x; a package's own __init__ is not a dependency
             graph[name] = {d for d in deps if not name.startswith(d + ".") and d != "rotorreg"}
         state = {}
-
-        def visit(node, stack):
-            state[node] = 1
-            for dep in graph[node]:
-                if state.get(dep) == 1:
-                    raise AssertionError("import circle: " + " -> ".join(stack[stack.index(dep):] + [dep]))
-                if dep not in state:
-                    visit(dep, stack + [dep])
-            state[node] = 2
-
         for node in graph:
             if node not in state:
-                visit(node, [node])
+                _visit(graph, state, node, [node])
+
+
+def _visit(graph, state, node, stack):
+    """Depth-first search that raises on the first back edge (a circle)."""
+    state[node] = 1
+    for dep in graph[node]:
+        if state.get(dep) == 1:
+            raise AssertionError("import circle: " + " -> ".join(stack[stack.index(dep):] + [dep]))
+        if dep not in state:
+            _visit(graph, state, dep, stack + [dep])
+    state[node] = 2
 
 
 @pytest.mark.parametrize("statement", [

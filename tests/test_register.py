@@ -11,6 +11,7 @@ import json
 import math
 
 import numpy as np
+import oracles as O
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
@@ -18,8 +19,6 @@ from hypothesis import strategies as st
 import rotorreg
 from rotorreg import DegenerateError, InputError, Transform, register
 from rotorreg.rotor import NEWTON_CAP
-
-import oracles as O
 
 EPS = O.EPS
 MAX_ERR = 1e-13

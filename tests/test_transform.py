@@ -10,13 +10,12 @@ import json
 import math
 
 import numpy as np
+import oracles as O
 import pytest
 from scipy.spatial.transform import Rotation
 
 from rotorreg import InputError, Transform
 from rotorreg.transform import canonical_quaternion, matrix_to_quaternion, quaternion_to_matrix
-
-import oracles as O
 
 EPS = O.EPS
 

@@ -125,7 +125,11 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         click.echo(format_summary(report))
 
 
-@cli.command(epilog=EXIT_CODES.replace("  0  success", "  0  every pair succeeded\n  1  at least one pair failed (see its error record)"))
+BATCH_EXIT_CODES = EXIT_CODES.replace(
+    "  0  success", "  0  every pair succeeded\n  1  at least one pair failed (see its error record)")
+
+
+@cli.command(epilog=BATCH_EXIT_CODES)
 @click.argument("manifest", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", "results", required=True, type=click.Path(dir_okay=False),
               help="Results file: one JSON object per pair (JSON Lines), written line by line.")

@@ -44,7 +44,6 @@ def synth_command(outdir, *, shape, n, rotation, angle_deg, axis, translation, s
 def demo_command(outdir) -> str:
     """Synthesise a torus pair (random rotation, a little noise), align it, report against the truth."""
     import rotorreg_synth
-
     from rotorreg.pipeline import align_files, format_summary
 
     out = _make_outdir(outdir)

@@ -1,6 +1,6 @@
 """Ground-truth rotations by preset, including the paper's singular family.
 
-The singular family (``/work/shared/paper/NOTES.md``): rotations whose Hamilton quaternion
+The singular family (``docs/method.md``): rotations whose Hamilton quaternion
 ``q = (w, x, y, z)`` satisfies ``s·q = w − x + y − z = 0`` with ``s = (1, −1, 1, −1)``. In
 axis–angle form ``cot(θ/2) = n_x − n_y + n_z``: every axis has exactly one singular angle, and
 every angle in ``[60°, 180°]`` is singular for a circle of axes. The paper's Algorithm 1 fails on
