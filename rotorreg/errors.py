@@ -29,6 +29,7 @@ class FileError(InputError):
 
     def __init__(self, path, message: str):
         self.path = str(path)
+        self.message = message
         super().__init__(f"{self.path}: {message}")
 
 

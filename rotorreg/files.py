@@ -14,7 +14,8 @@ from pathlib import Path
 
 from .errors import FileError
 
-__all__ = ["atomic_output", "check_readable", "read_bytes", "same_file", "one_line"]
+__all__ = ["OutputGroup", "atomic_output", "check_output", "check_readable", "read_bytes", "resolve_output",
+           "same_file", "one_line", "STDOUT"]
 
 
 def one_line(exc: BaseException, limit: int = 240) -> str:
@@ -67,58 +68,214 @@ def _fsync_dir(folder: Path) -> None:
             os.close(fd)
 
 
+#: The path that means standard output where an option documents it (``-o -``, ``--matrix-out -``).
+STDOUT = "-"
+_NAME_MAX = 255
+_COPY_CHUNK = 1 << 20
+
+
+def resolve_output(path) -> Path:
+    """Where writing ``path`` really goes: links followed to their final target (a dangling link to
+    the file it names), so that a link is written through and never replaced. ``-`` stays ``-``."""
+    if os.fspath(path) == STDOUT:
+        return Path(STDOUT)
+    return Path(os.path.realpath(os.fspath(path)))
+
+
+def is_regular_destination(real: Path) -> bool:
+    """True when writing ``real`` creates or replaces a regular file (False for ``-``, devices, FIFOs)."""
+    if str(real) == STDOUT:
+        return False
+    try:
+        st = os.stat(real)
+    except FileNotFoundError:
+        return True
+    return stat.S_ISREG(st.st_mode)
+
+
+def check_output(path, what: str | None = None) -> None:
+    """Raise :class:`FileError` now, before any work, if ``path`` cannot be written.
+
+    ``what`` is how the message names the argument (e.g. ``"--output out.json"``); default the path.
+    """
+    label = what or os.fspath(path)
+    real = resolve_output(path)
+    if str(real) == STDOUT:
+        return
+    if len(real.name.encode()) > _NAME_MAX:
+        raise FileError(label, f"the file name is longer than {_NAME_MAX} bytes")
+    if real.is_dir():
+        raise FileError(label, "is a directory, expected a file path")
+    if not is_regular_destination(real):
+        if not os.access(real, os.W_OK):
+            raise FileError(label, "permission denied: cannot write to it")
+        return
+    folder = real.parent
+    shown = f"{str(folder)!r}" + (f" (where the link {os.fspath(path)!r} points)" if os.path.islink(path) else "")
+    if not folder.is_dir():
+        raise FileError(label, f"cannot write: the folder {shown} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise FileError(label, f"cannot write: permission denied in the folder {shown}")
+
+
+def _temp_name(real: Path) -> str:
+    """A hidden temporary name beside ``real`` that keeps its suffix and fits in NAME_MAX."""
+    tag = secrets.token_hex(4)
+    name = f".{real.stem}.{tag}.tmp{real.suffix}"
+    if len(name.encode()) > _NAME_MAX:
+        name = f".rotorreg.{tag}.tmp{real.suffix}"[-_NAME_MAX:]
+    return name
+
+
+class _Staged:
+    """One output of an :class:`OutputGroup`: the user's path, where it really goes, and its temporary file."""
+
+    __slots__ = ("path", "real", "tmp", "regular")
+
+    def __init__(self, path, real: Path, tmp: Path, regular: bool):
+        self.path, self.real, self.tmp, self.regular = path, real, tmp, regular
+
+
+def _copy_to(tmp: Path, path, real: Path) -> None:
+    """Stream the staged bytes into a non-regular destination (standard output, a device, a FIFO)."""
+    try:
+        if str(real) == STDOUT:
+            import sys
+
+            sys.stdout.flush()
+            fd, close = 1, False
+        else:
+            # O_NONBLOCK: a FIFO without a reader fails at once (ENXIO) instead of blocking forever
+            fd = os.open(real, os.O_WRONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+            close = True
+            os.set_blocking(fd, True)
+        try:
+            with open(tmp, "rb") as src:
+                while chunk := src.read(_COPY_CHUNK):
+                    view = memoryview(chunk)
+                    while view:
+                        view = view[os.write(fd, view):]
+        finally:
+            if close:
+                os.close(fd)
+    except OSError as exc:
+        import errno
+
+        why = "no process reads from it (a FIFO needs a reader)" if exc.errno == errno.ENXIO else one_line(exc)
+        raise FileError(path, f"cannot write: {why}") from exc
+
+
+class OutputGroup:
+    """Write several files all or none: each is staged in a temporary file and only committed when
+    every one has been written.
+
+    ``stage(path)`` returns the temporary path to write. A link is written through to its target
+    (the link stays); a regular destination gets its temporary beside it and is ``os.replace``-d
+    (fsync-ed first, taking over the old file's permission bits), so each file is atomic; a
+    non-regular destination — ``-`` (standard output), a character device, a FIFO — is never replaced:
+    its bytes are staged in the system's temporary folder and then written to it directly, with write
+    errors reported (``/dev/full`` is a :class:`FileError` naming the path). The commit writes those
+    streams first, then renames the files in the order they were staged (stage the marker of a
+    complete run, e.g. the JSON, last), with SIGINT, SIGTERM and SIGHUP held back until every rename
+    is done. If anything fails before the commit, every temporary file is removed and no destination
+    is touched.
+    """
+
+    def __init__(self):
+        self._staged: list[_Staged] = []
+
+    def stage(self, path) -> Path:
+        check_output(path)
+        real = resolve_output(path)
+        regular = is_regular_destination(real)
+        if regular:
+            tmp = real.parent / _temp_name(real)
+            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+            try:    # O_EXCL: never clobber anything; 0o666 lets the umask apply as for any new file
+                os.close(os.open(tmp, flags, 0o666))
+            except OSError as exc:
+                raise FileError(path, f"cannot write: {one_line(exc)}") from exc
+            with suppress(OSError):
+                if real.exists():
+                    os.chmod(tmp, stat.S_IMODE(real.stat().st_mode))
+        else:
+            import tempfile
+
+            fd, name = tempfile.mkstemp(prefix=".rotorreg.", suffix=Path(os.fspath(path)).suffix)
+            os.close(fd)
+            tmp = Path(name)
+        self._staged.append(_Staged(path, real, tmp, regular))
+        return tmp
+
+    def discard(self) -> None:
+        for s in self._staged:
+            with suppress(OSError):
+                os.unlink(s.tmp)
+        self._staged.clear()
+
+    def commit(self) -> None:
+        import signal
+        import threading
+
+        try:
+            for s in self._staged:
+                if not s.regular:
+                    _copy_to(s.tmp, s.path, s.real)
+            for s in self._staged:
+                if s.regular:
+                    try:
+                        with open(s.tmp, "rb+") as fh:
+                            os.fsync(fh.fileno())
+                    except OSError as exc:
+                        raise FileError(s.path, f"cannot write: {one_line(exc)}") from exc
+            held = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+            mask = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, held) if mask else None
+            try:
+                for s in self._staged:
+                    if s.regular:
+                        try:
+                            os.replace(s.tmp, s.real)
+                        except OSError as exc:
+                            raise FileError(s.path, f"cannot write: {one_line(exc)}") from exc
+            finally:
+                if mask:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            for folder in {s.real.parent for s in self._staged if s.regular}:
+                _fsync_dir(folder)
+        finally:
+            self.discard()
+
+    def __enter__(self) -> "OutputGroup":
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is None:
+            self.commit()
+            return
+        staged = list(self._staged)
+        self.discard()
+        # name the user's path, never our temporary one
+        if isinstance(exc, FileError):
+            for s in staged:
+                if exc.path == str(s.tmp):
+                    raise FileError(s.path, exc.message) from exc
+        elif isinstance(exc, OSError):
+            failed = next((s for s in staged if exc.filename in (str(s.tmp), s.tmp)), staged[-1] if staged else None)
+            if failed is not None:
+                raise FileError(failed.path, f"cannot write: {one_line(exc)}") from exc
+
+
 @contextmanager
 def atomic_output(path):
-    """Write a file atomically: yield a temporary path beside ``path``, then rename it over.
-
-    The temporary file ``.<stem>.<random>.tmp<suffix>`` is created (empty) in the destination
-    folder, so a writer that picks its format from the suffix still sees the right one. On
-    normal exit it is fsync-ed and ``os.replace``-d onto ``path`` (taking over the existing
-    file's permission bits); if the block raises, it is removed and an existing ``path`` is left
-    untouched.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        The file to create or replace.
-
-    Yields
-    ------
-    pathlib.Path
-        The temporary file to write.
+    """Write one file atomically: yield a temporary path to write, committed as in :class:`OutputGroup`.
 
     Raises
     ------
     FileError
-        The destination is a directory, its folder does not exist, or the file cannot be
-        created or renamed.
+        The destination is a directory, its folder does not exist or is not writable, or the write,
+        the copy to a device or the rename failed; the message names ``path``.
     """
-    target = Path(os.fspath(path))
-    folder = target.parent
-    if target.is_dir():
-        raise FileError(target, "is a directory, expected a file path to write")
-    if not folder.is_dir():
-        raise FileError(target, f"cannot write: the folder {str(folder)!r} does not exist")
-    tmp = folder / f".{target.stem}.{secrets.token_hex(4)}.tmp{target.suffix}"
-    try:
-        # O_EXCL: never clobber anything; mode 0o666 lets the umask apply as for any new file
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-        os.close(fd)
-    except OSError as exc:
-        raise FileError(target, f"cannot write: {one_line(exc)}") from exc
-    try:
-        if target.exists():
-            with suppress(OSError):
-                os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
-        yield tmp
-        try:
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, target)
-        except OSError as exc:
-            raise FileError(target, f"cannot write: {one_line(exc)}") from exc
-    except BaseException:
-        with suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(folder)
+    group = OutputGroup()
+    with group:
+        yield group.stage(path)

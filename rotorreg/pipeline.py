@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import os
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Union
@@ -16,8 +15,8 @@ from typing import Union
 import numpy as np
 
 from . import __version__, io
-from .errors import DegenerateError, InputError, NonFiniteError, UsageError
-from .files import atomic_output, same_file
+from .errors import DegenerateError, FileError, InputError, NonFiniteError, UsageError
+from .files import STDOUT, OutputGroup, check_output, same_file
 from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
 from .transform import Transform
 
@@ -34,23 +33,28 @@ class AlignReport:
 
 
 def check_outputs(inputs: dict, outputs: dict) -> None:
-    """Fail fast (exit 2) on outputs that cannot be written or would overwrite an input.
+    """Fail fast (exit 2), before any work, on outputs that cannot be written or would overwrite an input.
 
     ``inputs`` and ``outputs`` map option names (e.g. ``"SOURCE"``, ``"--output"``) to paths or None.
+    ``-`` (standard output) is allowed where an option documents it (``--output``, ``--matrix-out``).
     """
     seen = {}
     for opt, path in outputs.items():
         if path is None:
             continue
-        folder = Path(path).resolve().parent
-        if not folder.is_dir():
-            raise UsageError(f"{opt} {path}: the folder {str(Path(path).parent) or '.'!r} does not exist")
-        if Path(path).is_dir():
-            raise UsageError(f"{opt} {path}: is a directory, expected a file path")
-        for in_opt, in_path in inputs.items():
-            if in_path is not None and same_file(path, in_path):
-                raise UsageError(f"{opt} {path}: is the {in_opt} input file; rotorreg never writes over an input")
-        real = os.path.realpath(path)
+        if os.fspath(path) == STDOUT:
+            if opt not in ("--output", "--matrix-out"):
+                raise UsageError(f"{opt} -: standard output is only for --output and --matrix-out")
+            real = STDOUT
+        else:
+            try:
+                check_output(path, f"{opt} {path}")
+            except FileError as exc:
+                raise UsageError(str(exc)) from None
+            for in_opt, in_path in inputs.items():
+                if in_path is not None and same_file(path, in_path):
+                    raise UsageError(f"{opt} {path}: is the {in_opt} input file; rotorreg never writes over an input")
+            real = os.path.realpath(path)
         if real in seen:
             raise UsageError(f"{opt} and {seen[real]} both name {path}; give each output its own file")
         seen[real] = opt
@@ -228,25 +232,18 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
 
 
 def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None) -> None:
-    """Write all outputs or none: each to a temporary file first, renamed only when all succeeded."""
+    """Write all outputs or none (:class:`rotorreg.files.OutputGroup`): each is staged first and committed
+    only when all were written; the JSON (``output``) is renamed last, as the marker of a complete run."""
     import json
 
     res = report.result
-    with ExitStack() as stack:
-        if output is not None:
-            tmp = stack.enter_context(atomic_output(output))
-            with open(tmp, "w", encoding="utf-8") as fh:
-                json.dump(report.data, fh, indent=2)
-                fh.write("\n")
+    with OutputGroup() as group:
         if matrix_out is not None:
-            tmp = stack.enter_context(atomic_output(matrix_out))
-            _write_matrix(tmp, report.transform.matrix)
+            _write_matrix(group.stage(matrix_out), report.transform.matrix)
         if aligned is not None:
-            tmp = stack.enter_context(atomic_output(aligned))
-            io.save(tmp, res.apply(src.points), src.faces)
+            io.save(group.stage(aligned), res.apply(src.points), src.faces)
         if inliers_out is not None:
-            tmp = stack.enter_context(atomic_output(inliers_out))
-            with open(tmp, "w", encoding="ascii") as fh:
+            with open(group.stage(inliers_out), "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
                 n = len(res.inliers)
                 si, ti = (np.arange(n) if v is None else v for v in (info["source_index"], info["target_index"]))
@@ -255,7 +252,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if rerun is not None:
             from .recording import log_alignment, open_recording
 
-            tmp = stack.enter_context(atomic_output(rerun))
+            tmp = group.stage(rerun)
             faces_ok = info["identity"]
             summary = format_summary(report)
             with open_recording(str(tmp)) as rec:
@@ -263,6 +260,10 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
                               summary="```\n" + summary + "\n```")
+        if output is not None:
+            with open(group.stage(output), "w", encoding="utf-8") as fh:
+                json.dump(report.data, fh, indent=2)
+                fh.write("\n")
     report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
 
 

@@ -79,10 +79,11 @@ def estimation_options(fn):
 @cli.command(epilog=EXIT_CODES)
 @click.argument("source", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("target", type=click.Path(dir_okay=False, path_type=str))
-@click.option("-o", "--output", type=click.Path(dir_okay=False), help="Write the transform and metrics as JSON.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Write the transform and metrics as JSON ('-': standard output).")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON object to stdout (and nothing else there).")
-@click.option("--matrix-out", type=click.Path(dir_okay=False),
-              help="Write the 4x4 matrix as text (4 lines of 4 numbers, %.17g).")
+@click.option("--matrix-out", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Write the 4x4 matrix as text (4 lines of 4 numbers, %.17g; '-': standard output).")
 @click.option("--aligned", type=click.Path(dir_okay=False),
               help="Write the source geometry mapped into the target frame (format by extension).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
@@ -121,8 +122,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         import json
 
         click.echo(json.dumps(report.data, indent=2))
-    else:
-        click.echo(format_summary(report))
+    else:   # with `-o -` or `--matrix-out -` standard output holds that file, so the summary goes to stderr
+        click.echo(format_summary(report), err="-" in (output, matrix_out))
 
 
 BATCH_EXIT_CODES = EXIT_CODES.replace(
@@ -217,10 +218,31 @@ def demo(outdir):
     click.echo(demo_command(outdir))
 
 
+class _Signalled(BaseException):
+    """SIGTERM or SIGHUP, raised in the main thread so that every output in progress is cleaned up."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_signalled(signum, frame):
+    raise _Signalled(signum)
+
+
 def main(argv=None) -> int:
-    """Console entry point: run the command and map every error to one stderr line and an exit code."""
+    """Console entry point: run the command and map every error to one stderr line and an exit code.
+
+    SIGTERM and SIGHUP are handled like Ctrl-C: temporary files are removed, nothing is half written,
+    and the exit code is 128 + the signal number.
+    """
+    import signal
+
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _raise_signalled)
     try:
         # without standalone mode click returns ctx.exit()'s code instead of raising
         rc = cli.main(args=argv, prog_name="rotorreg", standalone_mode=False)
@@ -254,6 +276,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         click.echo("rotorreg: error: interrupted", err=True)
         return 130
+    except _Signalled as exc:
+        click.echo(f"rotorreg: error: stopped by {signal.Signals(exc.signum).name}", err=True)
+        return 128 + exc.signum
     return rc if isinstance(rc, int) else 0
 
 
