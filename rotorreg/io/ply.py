@@ -1,0 +1,192 @@
+"""PLY: read with ``plyfile`` (ASCII and binary), with a lenient re-read of MeshLab-style ASCII face rows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileError
+from ..files import one_line as _one_line
+from ..files import read_bytes as _read_bytes
+from ._common import _fan, _preview, _require, _xyz_columns
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+_FACE_LISTS = ("vertex_indices", "vertex_index")
+
+
+def _is_packed_xyz_double(dtype: np.dtype) -> bool:
+    """True for a record of exactly native float64 x, y, z at offsets 0, 8, 16 (a view is (n, 3))."""
+    if dtype.names != ("x", "y", "z") or dtype.itemsize != 24:
+        return False
+    return all(dtype.fields[c][0] == np.dtype("=f8") and dtype.fields[c][1] == 8 * i for i, c in enumerate("xyz"))
+
+
+def _ply_header(raw: bytes):
+    """Minimal PLY header parse: ``(format, [(name, count, [(prop, list?, dtype)])], body_start)``."""
+    end = raw.find(b"end_header")
+    if end < 0:
+        return None
+    nl = raw.find(b"\n", end)
+    body = len(raw) if nl < 0 else nl + 1
+    fmt, elements = None, []
+    for line in raw[:end].decode("ascii", errors="replace").splitlines():
+        t = line.split()
+        if not t:
+            continue
+        if t[0] == "format" and len(t) > 1:
+            fmt = t[1]
+        elif t[0] == "element" and len(t) == 3:
+            elements.append((t[1], int(t[2]), []))
+        elif t[0] == "property" and elements:
+            if t[1] == "list" and len(t) == 5:
+                elements[-1][2].append((t[4], True, _PLY_TYPES.get(t[3], "f8")))
+            elif len(t) == 3:
+                elements[-1][2].append((t[2], False, _PLY_TYPES.get(t[1], "f8")))
+    return fmt, elements, body
+
+
+def _ply_ascii_lenient(p: Path, raw: bytes):
+    """Re-read an ASCII PLY whose non-vertex rows do not match the header.
+
+    Vertex rows must match the header exactly; of each face row only the leading index list is
+    read (the rest is ignored); other elements are skipped row by row.
+    """
+    fmt, elements, body_start = _ply_header(raw)
+    lines = raw[body_start:].decode("ascii", errors="replace").split("\n")
+    header_lines = raw[:body_start].count(b"\n")
+    pos, points, faces = 0, None, None
+    for name, count, props in elements:
+        rows = lines[pos : pos + count]
+        if len(rows) < count or (count and not rows[-1].strip()):
+            raise FileError(
+                p, f"truncated PLY: element '{name}' declares {count} rows, the file ends before"
+            )
+        if name == "vertex":
+            if any(is_list for _, is_list, _ in props):
+                raise FileError(p, "PLY vertex element has list properties: cannot read it")
+            names = [n for n, _, _ in props]
+            cols = {}
+            toks = [r.split() for r in rows]
+            for i, t in enumerate(toks):
+                if len(t) != len(props):
+                    raise FileError(
+                        p,
+                        f"line {header_lines + pos + i + 1}: vertex row has {len(t)} values, "
+                        f"the header declares {len(props)}",
+                    )
+            for c in "xyz":
+                if c in names:
+                    j = names.index(c)
+                    dtype = props[j][2]
+                    try:
+                        col = np.array([t[j] for t in toks], dtype=np.float64)
+                    except ValueError as exc:
+                        raise FileError(p, f"PLY vertex '{c}' value is not a number: {exc}") from exc
+                    with np.errstate(over="ignore"):  # as plyfile: 1e39 as float is inf
+                        cols[c] = col.astype(dtype) if dtype.startswith("f") else col
+            points = _xyz_columns(p, cols, "PLY vertex element")
+        elif name == "face" and props and props[0][1] and props[0][0] in _FACE_LISTS:
+            polys = []
+            for i, r in enumerate(rows):
+                t, k = r.split(), -1
+                try:
+                    k = int(t[0])
+                    idx = [int(v) for v in t[1 : 1 + k]]
+                except (ValueError, IndexError):
+                    idx = []
+                if not t or len(idx) != k:
+                    raise FileError(
+                        p, f"line {header_lines + pos + i + 1}: malformed face row {_preview(r)}"
+                    )
+                polys.append(idx)
+            faces = _fan(polys)
+        pos += count
+    if points is None:
+        raise FileError(p, "PLY header declares no 'vertex' element")
+    return points, faces
+
+
+def _load_ply(p: Path):
+    plyfile = _require("plyfile", "plyfile", "reading PLY files")
+    with open(p, "rb") as fh:
+        head = fh.read(4)
+    if not head.startswith(b"ply") or head[3:4] not in (b"\n", b"\r"):
+        raise FileError(p, f"not a PLY file: expected the magic line 'ply', found {_preview(head)}")
+    triangles = {"face": {name: 3 for name in _FACE_LISTS}}
+    try:
+        try:
+            # fast path: memory-map faces assuming triangles; plyfile checks every list length
+            data = plyfile.PlyData.read(str(p), known_list_len=triangles)
+        except plyfile.PlyElementParseError as exc:
+            if "unexpected list length" not in str(exc):
+                raise
+            data = plyfile.PlyData.read(str(p))
+    except plyfile.PlyHeaderParseError as exc:
+        raise FileError(p, f"bad PLY header: {_one_line(exc)}") from exc
+    except plyfile.PlyElementParseError as exc:
+        raw = _read_bytes(p)
+        header = _ply_header(raw)
+        element = exc.element.name if exc.element is not None else None
+        if header and header[0] == "ascii" and element not in (None, "vertex"):
+            return _ply_ascii_lenient(p, raw)
+        count = exc.element.count if exc.element is not None else "?"
+        raise FileError(
+            p,
+            f"truncated or corrupt PLY data ({' '.join(str(exc).split())}); "
+            f"the header declares {count} '{element}' rows",
+        ) from exc
+    except UnicodeDecodeError as exc:
+        raise FileError(p, f"bad PLY header: not ASCII text ({_one_line(exc)})") from exc
+
+    names = [e.name for e in data.elements]
+    if "vertex" not in names:
+        raise FileError(
+            p,
+            "PLY header declares no 'vertex' element; found elements: "
+            f"{', '.join(names) or 'none'}",
+        )
+    vertex = data["vertex"].data
+    if _is_packed_xyz_double(vertex.dtype):     # the common float64 cloud: one contiguous copy
+        points = np.array(vertex.view(np.dtype("=f8")).reshape(-1, 3))
+    else:
+        points = _xyz_columns(p, {n: vertex[n] for n in vertex.dtype.names or ()}, "PLY vertex element")
+    faces = None
+    if "face" in names:
+        face = data["face"].data
+        key = next((k for k in _FACE_LISTS if k in (face.dtype.names or ())), None)
+        if key is not None and len(face):
+            column = face[key]
+            if column.dtype != object:  # memory-mapped (m, 3) triangles
+                faces = np.array(column, dtype=np.int64).reshape(len(face), -1)
+            else:
+                faces = _fan(column)
+    del data, vertex  # release the memory map
+    return points, faces
+
+
+def _save_ply(tmp: Path, points, faces, binary):
+    plyfile = _require("plyfile", "plyfile", "writing PLY files")
+    vertex = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    vertex["x"], vertex["y"], vertex["z"] = points[:, 0], points[:, 1], points[:, 2]
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
+    if faces is not None:
+        index_type = "<i4" if len(points) <= np.iinfo(np.int32).max else "<u4"
+        face = np.empty(len(faces), dtype=[("vertex_indices", index_type, (3,))])
+        face["vertex_indices"] = faces
+        elements.append(
+            plyfile.PlyElement.describe(
+                face, "face", len_types={"vertex_indices": "u1"},
+                val_types={"vertex_indices": index_type[1:]},
+            )
+        )  # fmt: skip
+    plyfile.PlyData(elements, text=not binary, byte_order="<").write(str(tmp))
+
+
+LOADERS = {".ply": _load_ply}
+SAVERS = {".ply": _save_ply}
