@@ -52,7 +52,25 @@ def _is_number(token: str) -> bool:
 
 
 def _split(s: str, delim):
+    """The fields of a data row, split at ``delim`` (white space for ``None``); a trailing ``,`` or ``;`` is ignored."""
+    s = s.rstrip(",;")
     return [t.strip() for t in s.split(delim)] if delim else s.split()
+
+
+def _delimiter(first_row: str):
+    """The separator of a text table, from its first data row: ``","``, ``";"`` or ``None`` (white space)."""
+    return "," if "," in first_row else (";" if ";" in first_row else None)
+
+
+def _raise_not_a_number(p: Path, numbered_tokens, expected: str) -> None:
+    """Raise a FileError naming the first token of ``(line number, tokens)`` rows that is not a number.
+
+    For use when numpy refused to parse a table; returns if every token is a number.
+    """
+    for no, toks in numbered_tokens:
+        for t in toks:
+            if not _is_number(t):
+                raise FileError(p, f"line {no}: {_preview(t)} is not a number; expected {expected}") from None
 
 
 def _data_rows(p: Path, lines: list[str], count_lines: bool = False) -> list[tuple[int, str]]:
@@ -86,11 +104,10 @@ def _parse_rows(p: Path, rows, ncols: int, exact: bool, expected: str):
     """
     if not rows:
         return np.empty((0, ncols)), np.empty(0, dtype=np.int64)
-    first = rows[0][1]
-    delim = "," if "," in first else (";" if ";" in first else None)
+    delim = _delimiter(rows[0][1])
     cells, short = [], None
     for no, s in rows:
-        toks = _split(s.rstrip(",;"), delim)
+        toks = _split(s, delim)
         if len(toks) < ncols or (exact and len(toks) != ncols):
             short = (no, s, len(toks))
             break
@@ -98,13 +115,7 @@ def _parse_rows(p: Path, rows, ncols: int, exact: bool, expected: str):
     try:
         values = np.array(cells, dtype=np.float64).reshape(len(cells), ncols)
     except ValueError:
-        # name the first row with a field that is not a number
-        for (no, s), toks in zip(rows, cells):
-            for t in toks:
-                if not _is_number(t):
-                    raise FileError(
-                        p, f"line {no}: {_preview(t)} is not a number; expected {expected}"
-                    ) from None
+        _raise_not_a_number(p, ((no, toks) for (no, _), toks in zip(rows, cells)), expected)
         raise  # pragma: no cover - np.array failed for another reason
     if short is not None:
         no, s, found = short

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import read_bytes as _read_bytes
-from ._common import _fan, _is_number, _preview, _text_lines
+from ._common import _fan, _preview, _raise_not_a_number, _text_lines
 
 
 def _load_obj(p: Path):
@@ -49,13 +49,8 @@ def _load_obj(p: Path):
     try:
         points = np.array(verts, dtype=np.float64)
     except ValueError:
-        for no, v in zip(vlines, verts):
-            for t in v:
-                if not _is_number(t):
-                    raise FileError(
-                        p, f"line {no}: {_preview(t)} is not a number; expected 'v x y z'"
-                    ) from None
-        raise  # pragma: no cover
+        _raise_not_a_number(p, zip(vlines, verts), "'v x y z'")
+        raise  # pragma: no cover - np.array failed for another reason
     return points, (_fan(polys) if polys else None)
 
 

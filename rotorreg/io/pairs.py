@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import FileError, InputError
 from ..files import check_readable as _check_readable
 from ..files import read_bytes as _read_bytes
-from ._common import _data_rows, _parse_rows, _preview, _split, _text_lines
+from ._common import _data_rows, _delimiter, _parse_rows, _preview, _split, _text_lines
 from .text import _load_npy_array
 
 __all__ = ["load_correspondences", "load_weights"]
@@ -37,8 +37,7 @@ def _table_from(p: Path, min_cols: int, max_cols: int, expected: str):
     if not rows:
         return np.empty((0, min_cols)), None
     first = rows[0][1]
-    delim = "," if "," in first else (";" if ";" in first else None)
-    ncols = len(_split(first.rstrip(",;"), delim))
+    ncols = len(_split(first, _delimiter(first)))
     if not min_cols <= ncols <= max_cols:
         raise FileError(
             p, f"line {rows[0][0]}: expected {expected}, found {ncols} column(s): {_preview(first)}"
