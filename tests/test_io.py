@@ -5,13 +5,16 @@ trips; atomic writes; correspondence and weight files."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import os
 import pickle
+import pkgutil
 import stat
 import struct
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -267,6 +270,30 @@ def test_supported_suffixes():
     }  # fmt: skip
     assert all(s == s.lower() and s.startswith(".") for s in rio.SUPPORTED_SUFFIXES)
     assert set(rio.SAVE_SUFFIXES) <= set(rio.SUPPORTED_SUFFIXES)
+
+
+def test_suffix_table_merges_every_format_module():
+    """Every suffix has exactly one loader (and at most one saver) among the modules of rotorreg.io, and the
+    merged tables hold all of them, in SUPPORTED_SUFFIXES and SAVE_SUFFIXES order."""
+    modules = [importlib.import_module(f"{rio.__name__}.{m.name}") for m in pkgutil.iter_modules(rio.__path__)]
+    for table, merged, suffixes in [
+        ("LOADERS", rio._LOADERS, rio.SUPPORTED_SUFFIXES),
+        ("SAVERS", rio._SAVERS, rio.SAVE_SUFFIXES),
+    ]:
+        claims = {}
+        for module in modules:
+            for suffix, function in getattr(module, table, {}).items():
+                claims.setdefault(suffix, []).append(function)
+        assert {s: len(f) for s, f in claims.items()} == dict.fromkeys(claims, 1), table
+        assert {s: f[0] for s, f in claims.items()} == merged, f"a module's {table} is not merged"
+        assert suffixes == tuple(merged)
+
+
+def test_merge_refuses_a_suffix_claimed_twice():
+    first = types.SimpleNamespace(__name__="first", LOADERS={".xyz": len})
+    second = types.SimpleNamespace(__name__="second", LOADERS={".xyz": abs})
+    with pytest.raises(RuntimeError, match=r"second\.LOADERS claims '\.xyz'"):
+        rio._merge((first, second), "LOADERS")
 
 
 def test_geometry_type():
