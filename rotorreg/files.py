@@ -41,11 +41,20 @@ def check_readable(path) -> Path:
     return p
 
 
-def read_bytes(p: Path) -> bytes:
+def read_bytes(p: Path, limit: int | None = None, what: str = "file") -> bytes:
+    """The bytes of a regular file; with ``limit``, refuse (FileError) a file larger than that, and
+    never read more than ``limit + 1`` bytes even if the file grows meanwhile."""
     try:
-        return p.read_bytes()
+        with open(p, "rb") as fh:
+            if limit is None:
+                return fh.read()
+            size = os.fstat(fh.fileno()).st_size
+            raw = fh.read(limit + 1) if size <= limit else b""
     except OSError as exc:
         raise FileError(p, f"cannot read: {one_line(exc)}") from exc
+    if size > limit or len(raw) > limit:
+        raise FileError(p, f"is {max(size, len(raw))} bytes, more than a {what} can be ({limit} bytes)")
+    return raw
 
 
 def same_file(a, b) -> bool:

@@ -262,7 +262,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                               summary="```\n" + summary + "\n```")
         if output is not None:
             with open(group.stage(output), "w", encoding="utf-8") as fh:
-                json.dump(report.data, fh, indent=2)
+                json.dump(report.data, fh, indent=2, allow_nan=False)
                 fh.write("\n")
     report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
 

@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike
 
 from .errors import DegenerateError, InputError, NonFiniteError
 from .estimators import ESTIMATORS
-from .transform import Transform, quaternion_to_matrix, rotation_entries
+from .transform import Transform, quaternion_to_matrix, real_array, rotation_entries
 
 __all__ = [
     "METHODS",
@@ -41,11 +41,7 @@ _TINY = 2.0**-900
 # --- validation ----------------------------------------------------------------------------------
 
 def _as_points(name, value) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"expected `{name}` to be a numeric array of shape (..., N, 3), "
-                         f"got {type(value).__name__}") from None
+    a = real_array(name, value, "an array of shape (..., N, 3)")
     if a.ndim < 2 or a.shape[-1] != 3:
         raise InputError(f"expected `{name}` to have shape (N, 3) or (..., N, 3), got {a.shape}")
     return a
@@ -74,10 +70,7 @@ def _validate(source, target, weights):
         raise InputError(f"expected at least one point pair, got N = 0 (shape {P.shape})")
     if weights is None:
         return P, Q, None
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"expected `weights` to be numeric, got {type(weights).__name__}") from None
+    w = real_array("weights", weights, "an array")
     if w.shape != (n,) and w.shape != P.shape[:-1]:
         expected = f"({n},)" if P.ndim == 2 else f"({n},) or {P.shape[:-1]}"
         raise InputError(f"expected `weights` to have shape {expected} (one per point pair), got {w.shape}")
@@ -87,10 +80,13 @@ def _validate(source, target, weights):
     if (w < 0).any():
         i = _first_index(w < 0)
         raise InputError(f"`weights` must be non-negative: weights[{i}] = {w[i]}")
-    total = w.sum(axis=-1)
-    if not (total > 0).all():
-        where = "" if w.ndim == 1 else f" for batch member {_first_index(~(total > 0))}"
+    top = w.max(axis=-1, keepdims=True)
+    if not (top > 0).all():
+        where = "" if w.ndim == 1 else f" for batch member {_first_index(~(top[..., 0] > 0))}"
         raise InputError(f"`weights` must not be all zero{where}")
+    # Scale the weights by an exact power of two so that the largest is in [1/2, 1): uniformly scaled
+    # weights (4.9e-324 or 1e308 alike) give the same result and no sum over- or underflows.
+    w = np.ldexp(w, -np.frexp(top)[1])
     if P.ndim > 2 and w.ndim == 1:
         w = np.broadcast_to(w, P.shape[:-1])
     return P, Q, w
@@ -277,6 +273,11 @@ def _moments(P, Q, w, centre):
 def _run_method(method, m):
     """The estimator of ``method`` (from :data:`~rotorreg.estimators.ESTIMATORS`) on the moments ``m``."""
     return ESTIMATORS[method].solve(m.b, m.spp, m.sqq, isinstance(m.spp, float))
+
+
+def _check_flag(name, value):
+    if not isinstance(value, (bool, np.bool_)):
+        raise InputError(f"expected `{name}` to be True or False, got {value!r}")
 
 
 def _check_method(method):
@@ -474,6 +475,7 @@ def estimate_rotation(source: ArrayLike, target: ArrayLike, weights: ArrayLike |
     """
     P, Q, w = _validate(source, target, weights)
     _check_method(method)
+    _check_flag("allow_degenerate", allow_degenerate)
     single = P.ndim == 2
     est = _run_method(method, _moments(P, Q, w, centre=False))
     _check_degeneracy(est.gap, allow_degenerate, P, w, single, centred=False)
@@ -523,30 +525,44 @@ class Registration(Transform):
         """True where ``g_H >= 1e-4``: unique and well conditioned."""
         return _at_least(self.degeneracy, ILL_CONDITIONED_BELOW)
 
+    def _distances(self, A, t) -> np.ndarray:
+        """``|target − (source·(−A) + t)|`` per pair, without overflow: squares of coordinates beyond
+        ~1e154 overflow, so such data are scaled by a power of two first (exact) and the result back."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            d2 = _squared_distances(self._source, self._target, A, t)
+        if np.isfinite(d2).all() and not (d2 > _HUGE).any():
+            return np.sqrt(d2)
+        top = max(float(np.abs(self._source).max()), float(np.abs(self._target).max()), float(np.abs(t).max()))
+        e = math.frexp(top)[1]
+        d2 = _squared_distances(np.ldexp(self._source, -e), np.ldexp(self._target, -e), A, np.ldexp(t, -e))
+        return np.ldexp(np.sqrt(d2), e)
+
     @property
     def residuals(self) -> np.ndarray:
         if self._residuals is None:
             A = -np.asarray(self.scale)[..., None, None] * np.swapaxes(self.rotation, -1, -2)
-            self._residuals = np.sqrt(_squared_distances(self._source, self._target, A, self.translation))
+            self._residuals = self._distances(A, np.asarray(self.translation))
         return self._residuals
 
-    def _rms(self, r2):
+    def _rms(self, r):
+        """Root mean square (weighted by the weights, if given) of distances ``r``, scaled against overflow."""
+        top = r.max(axis=-1, keepdims=True)
+        e = np.frexp(np.where(top > 0, top, 1.0))[1]
+        rs = np.ldexp(r, -e)
         if self._weights is None:
-            v = r2.mean(axis=-1)
+            v = (rs * rs).mean(axis=-1)
         else:
-            v = (self._weights * r2).sum(axis=-1) / self._weights.sum(axis=-1)
-        v = np.sqrt(v)
+            v = (self._weights * rs * rs).sum(axis=-1) / self._weights.sum(axis=-1)
+        v = np.ldexp(np.sqrt(v), e[..., 0])
         return float(v) if v.ndim == 0 else v
 
     @property
     def rmse(self):
-        r = self.residuals
-        return self._rms(r * r)
+        return self._rms(self.residuals)
 
     @property
     def rmse_before(self):
-        identity = -np.eye(3)
-        return self._rms(_squared_distances(self._source, self._target, identity, np.zeros(3)))
+        return self._rms(self._distances(-np.eye(3), np.zeros(3)))
 
     def to_dict(self) -> dict:
         """:meth:`Transform.to_dict` plus centroids, metrics and diagnostics (single problems)."""
@@ -617,6 +633,8 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     """
     P, Q, w = _validate(source, target, weights)
     _check_method(method)
+    _check_flag("scale", scale)
+    _check_flag("allow_degenerate", allow_degenerate)
     if robust is not None:
         from .robust import robust_fit
 

@@ -109,7 +109,9 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
 
     if kernel not in KERNELS:
         raise InputError(f"expected `robust` to be one of {', '.join(KERNELS)}, got {kernel!r}")
-    if inlier_threshold is not None and not (np.isfinite(inlier_threshold) and inlier_threshold > 0):
+    number = isinstance(inlier_threshold, (int, float, np.integer, np.floating)) and \
+        not isinstance(inlier_threshold, bool)
+    if inlier_threshold is not None and not (number and np.isfinite(inlier_threshold) and inlier_threshold > 0):
         raise InputError(f"expected `inlier_threshold` to be a positive number, got {inlier_threshold!r}")
     if shape is not None and len(shape) != 2:
         raise InputError(f"robust registration takes one problem of shape (N, 3), got {tuple(shape)}")

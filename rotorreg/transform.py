@@ -74,8 +74,26 @@ def matrix_to_quaternion(R) -> np.ndarray:
     return canonical_quaternion(q)
 
 
+#: A transform file (the JSON of ``rotorreg align`` with metrics, or a 4×4 matrix) is far below this.
+_TRANSFORM_BYTES = 1 << 20
+
+
+def real_array(name, value, expected: str) -> np.ndarray:
+    """``value`` as a float64 array, refusing what is not real numbers (complex, bool, strings, objects):
+    an :class:`InputError` naming ``name`` and saying ``expected``."""
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError) as exc:      # ragged nested lists and the like
+        raise InputError(f"expected `{name}` to be {expected}, got {type(value).__name__} ({exc})") from None
+    if a.dtype.kind not in "fiu":
+        kind = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "objects"}.get(
+            a.dtype.kind, f"dtype {a.dtype}")
+        raise InputError(f"expected `{name}` to be {expected} of real numbers, got {kind}")
+    return a.astype(np.float64, copy=False)
+
+
 def _as_float_array(name, value, shape_tail) -> np.ndarray:
-    a = np.asarray(value, dtype=np.float64)
+    a = real_array(name, value, f"an array of shape (..., {', '.join(map(str, shape_tail))})")
     if a.shape[a.ndim - len(shape_tail):] != shape_tail or a.ndim < len(shape_tail):
         raise InputError(f"expected `{name}` to have shape (..., {', '.join(map(str, shape_tail))}), got {a.shape}")
     return a
@@ -228,7 +246,7 @@ class Transform:
         from .files import atomic_output
 
         with atomic_output(path) as tmp, open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(self.to_dict(), fh, indent=2)
+            json.dump(self.to_dict(), fh, indent=2, allow_nan=False)
             fh.write("\n")
 
     def save_txt(self, path) -> None:
@@ -249,15 +267,12 @@ class Transform:
         import os
 
         from .errors import FileError
+        from .files import check_readable, read_bytes
 
         p = os.fspath(path)
-        try:
-            with open(p, "rb") as fh:
-                raw = fh.read()
-        except FileNotFoundError:
-            raise FileError(p, "file not found, expected a transform (JSON or a 4x4 text matrix)") from None
-        except OSError as exc:
-            raise FileError(p, f"cannot read: {exc.strerror or exc}") from exc
+        if not os.path.lexists(p):
+            raise FileError(p, "file not found, expected a transform (JSON or a 4x4 text matrix)")
+        raw = read_bytes(check_readable(p), limit=_TRANSFORM_BYTES, what="transform file")
         text = raw.decode("utf-8", errors="replace").strip()
         try:
             if text.startswith("{"):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 import oracles as O
@@ -637,3 +638,77 @@ def test_chunked_path_reports_nonfinite_input(monkeypatch):
     Q[12_345, 1] = np.nan
     with pytest.raises(rotorreg.InputError, match="12345"):
         rotorreg.register(P, Q)
+
+
+# --- hardening: arguments, weights, huge coordinates -----------------------------------------------
+
+def _hard_pair(n=20, seed=70):
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(n, 3))
+    c, s = np.cos(0.5), np.sin(0.5)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return P, P @ R.T + [5.0, -7.0, 2.0], R
+
+
+@pytest.mark.parametrize("w", [4.9e-324, 1e-300, 1e-8, 1.0, 1e8, 1e300, 1e307, 1e308])
+def test_uniformly_scaled_weights_do_not_change_the_result(w):
+    """Guards unnormalised weights: all 4.9e-324 was 'symmetric point set', 1e307 gave t = 0 and a
+    rotation 2.6 rad off, 1e308 an internal LinAlgError."""
+    P, Q, R = _hard_pair()
+    ref = rotorreg.register(P, Q)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = rotorreg.register(P, Q, np.full(len(P), w))
+    assert np.abs(res.rotation - R).max() < 1e-14
+    assert np.abs(res.translation - [5.0, -7.0, 2.0]).max() < 1e-13
+    assert res.rmse == pytest.approx(ref.rmse, abs=1e-14)
+
+
+@pytest.mark.parametrize("bad,name", [
+    (lambda P: P + 0j, "complex"), (lambda P: P > 0, "booleans"), (lambda P: P.astype(str), "strings"),
+    (lambda P: [[1.0, 2.0, 3.0], [1.0, 2.0]], "source"),
+])
+def test_non_real_points_are_input_errors(bad, name):
+    """Guards library coercions: complex (imaginary part dropped, rmse 0), bool and string arrays were
+    accepted."""
+    P, Q, _ = _hard_pair()
+    with pytest.raises(rotorreg.InputError, match=name):
+        rotorreg.register(bad(P), Q)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"scale": "yes"}, "scale"), ({"allow_degenerate": 1}, "allow_degenerate"),
+    ({"robust": "tls", "inlier_threshold": "1"}, "inlier_threshold"),
+    ({"robust": "tls", "inlier_threshold": True}, "inlier_threshold"),
+    ({"robust": "tls", "inlier_threshold": float("nan")}, "inlier_threshold"),
+])
+def test_bad_option_values_are_input_errors(kwargs, match):
+    P, Q, _ = _hard_pair()
+    with pytest.raises(rotorreg.InputError, match=match):
+        rotorreg.register(P, Q, **kwargs)
+
+
+def test_apply_of_non_points_is_an_input_error():
+    P, Q, _ = _hard_pair()
+    with pytest.raises(rotorreg.InputError, match="points"):
+        rotorreg.register(P, Q).apply("abc")
+
+
+@pytest.mark.parametrize("scale", [1e150, 1e200, 1e300])
+def test_metrics_of_huge_coordinates_are_finite_and_strict_json(scale):
+    """Guards metric overflow: at coordinates ~1e300 rmse/max/median were inf and the JSON held
+    `Infinity`, which strict parsers refuse."""
+    import json
+
+    P, Q, _ = _hard_pair()
+    rng = np.random.default_rng(71)
+    Q = Q + 1e-3 * rng.normal(size=Q.shape)
+    small = rotorreg.register(P, Q).to_dict()["metrics"]
+    d = rotorreg.register(P * scale, Q * scale).to_dict()
+
+    def refuse(constant):
+        raise AssertionError(f"non-finite JSON constant {constant}")
+
+    json.loads(json.dumps(d, allow_nan=False), parse_constant=refuse)
+    for key in ("rmse_before", "rmse", "max", "median"):
+        assert d["metrics"][key] == pytest.approx(small[key] * scale, rel=1e-9), key

@@ -357,3 +357,21 @@ def test_repr():
     T = Transform(O.quat_to_matrix(O.axis_angle_quat((0, 0, 1), math.pi / 2)), [1.0, 2.0, 3.0])
     text = repr(T)
     assert "90" in text and "translation=[1.0, 2.0, 3.0]" in text
+
+
+def test_load_refuses_devices_fifos_and_huge_files(tmp_path):
+    """Guards unbounded reads: Transform.load('/dev/zero') grew without bound (MemoryError), a FIFO hung."""
+    import os
+
+    from rotorreg import FileError, Transform
+
+    with pytest.raises(FileError, match="not a regular file"):
+        Transform.load("/dev/zero")
+    fifo = tmp_path / "t.json"
+    os.mkfifo(fifo)
+    with pytest.raises(FileError, match="not a regular file"):
+        Transform.load(fifo)
+    big = tmp_path / "big.txt"
+    big.write_bytes(b" " * (2 << 20))
+    with pytest.raises(FileError, match="more than a transform file can be"):
+        Transform.load(big)

@@ -121,7 +121,7 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
     if as_json:
         import json
 
-        click.echo(json.dumps(report.data, indent=2))
+        click.echo(json.dumps(report.data, indent=2, allow_nan=False))
     else:   # with `-o -` or `--matrix-out -` standard output holds that file, so the summary goes to stderr
         click.echo(format_summary(report), err="-" in (output, matrix_out))
 
