@@ -402,3 +402,41 @@ def test_everything_but_bench_works_without_open3d(pair, tmp_path):
     bench_env = dict(env, PYTHONPATH=os.pathsep.join([str(shadow), str(ROOT / "benchmarks")]))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=bench_env, timeout=300)
     assert proc.stdout.strip() == "None" and "apt-get install libusb-1.0-0" in proc.stderr
+
+
+# --- exit codes and messages as the README states them -------------------------------------------
+
+def test_no_subcommand_prints_the_help_readably():
+    """Guards `rotorreg` alone: the whole help was squashed into one 'error:' line."""
+    proc = run()
+    assert proc.returncode == 2
+    assert proc.stdout.startswith("Usage: rotorreg") and "\n  align" in proc.stdout and "error" not in proc.stderr
+
+
+@pytest.mark.parametrize("which", ["source", "correspondences", "transform"])
+def test_a_directory_as_input_is_a_data_error_exit_1(pair, tmp_path, which):
+    """Guards the README's exit codes: an unreadable input or a directory gave 2 (click's check)."""
+    folder = tmp_path / "adir"
+    folder.mkdir()
+    if which == "source":
+        proc = run("align", folder, pair[1])
+    elif which == "correspondences":
+        proc = run("align", *pair, "-c", folder)
+    else:
+        proc = run("apply", folder, pair[0], tmp_path / "o.ply")
+    assert proc.returncode == 1, proc.stderr
+    assert f"{folder}: is a directory" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0"])
+def test_bad_inlier_thresholds_are_usage_errors(pair, value):
+    """Guards consistency: nan gave 1 and -1 gave 2; every bad value of an option is a usage error."""
+    proc = run("align", *pair, "--robust", "tls", "--inlier-threshold", value)
+    assert proc.returncode == 2 and "--inlier-threshold" in proc.stderr
+
+
+def test_apply_of_a_device_as_transform_is_refused_at_once(pair, tmp_path):
+    """Guards unbounded reads: `rotorreg apply /dev/zero s.ply o.ply` grew to 3.7 GiB."""
+    proc = run("apply", "/dev/zero", pair[0], tmp_path / "o.ply")
+    assert proc.returncode == 1 and "/dev/zero: is not a regular file" in proc.stderr
+    assert not (tmp_path / "o.ply").exists()

@@ -46,6 +46,16 @@ def cli(debug):
     """
 
 
+#: Input files are checked by the library (exit 1, README), not by click (which would exit 2).
+INPUT_PATH = click.Path(path_type=str)
+
+
+def _finite(ctx, param, value):
+    if value is not None and not value < float("inf"):
+        raise click.BadParameter(f"expected a finite number, got {value}")
+    return value
+
+
 def _choices(table) -> str:
     return "; ".join(f"{name}: {entry.summary}" for name, entry in table.items())
 
@@ -61,7 +71,7 @@ ESTIMATION_OPTIONS = [
                                                       "return one optimal rotation (exit 0).")),
     (("--robust",), dict(type=click.Choice(list(KERNELS)),
                          help=f"Outlier-robust IRLS with this kernel ({_choices(KERNELS)}).")),
-    (("--inlier-threshold",), dict(type=click.FloatRange(min=0, min_open=True),
+    (("--inlier-threshold",), dict(type=click.FloatRange(min=0, min_open=True), callback=_finite,
                                    help="Residual above which a pair is an outlier, in the data's units "
                                         "(default: estimated).")),
 ]
@@ -77,8 +87,8 @@ def estimation_options(fn):
 
 
 @cli.command(epilog=EXIT_CODES)
-@click.argument("source", type=click.Path(dir_okay=False, path_type=str))
-@click.argument("target", type=click.Path(dir_okay=False, path_type=str))
+@click.argument("source", type=INPUT_PATH)
+@click.argument("target", type=INPUT_PATH)
 @click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True),
               help="Write the transform and metrics as JSON ('-': standard output).")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON object to stdout (and nothing else there).")
@@ -88,10 +98,10 @@ def estimation_options(fn):
               help="Write the source geometry mapped into the target frame (format by extension).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
               help="Log source, target, aligned source and correspondences to a Rerun .rrd file.")
-@click.option("-c", "--correspondences", type=click.Path(dir_okay=False),
+@click.option("-c", "--correspondences", type=INPUT_PATH,
               help="Pairs 'source_index target_index [weight]' (0-based; text or .npy). "
                    "Default: pair by index.")
-@click.option("-w", "--weights", type=click.Path(dir_okay=False), help="One non-negative weight per pair.")
+@click.option("-w", "--weights", type=INPUT_PATH, help="One non-negative weight per pair.")
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
@@ -131,7 +141,7 @@ BATCH_EXIT_CODES = EXIT_CODES.replace(
 
 
 @cli.command(epilog=BATCH_EXIT_CODES)
-@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.argument("manifest", type=INPUT_PATH)
 @click.option("-o", "--output", "results", required=True, type=click.Path(dir_okay=False),
               help="Results file: one JSON object per pair (JSON Lines), written line by line.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
@@ -165,8 +175,8 @@ def batch(ctx, manifest, results, jobs, resume, **estimation):
 
 
 @cli.command(epilog=EXIT_CODES)
-@click.argument("transform", type=click.Path(dir_okay=False))
-@click.argument("input_path", metavar="INPUT", type=click.Path(dir_okay=False))
+@click.argument("transform", type=INPUT_PATH)
+@click.argument("input_path", metavar="INPUT", type=INPUT_PATH)
 @click.argument("output", type=click.Path(dir_okay=False))
 @click.option("--invert", is_flag=True, help="Apply the inverse transform.")
 def apply(transform, input_path, output, invert):
@@ -247,6 +257,9 @@ def main(argv=None) -> int:
         # without standalone mode click returns ctx.exit()'s code instead of raising
         rc = cli.main(args=argv, prog_name="rotorreg", standalone_mode=False)
     except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.exceptions.NoArgsIsHelpError as exc:     # `rotorreg` alone: the help, readable
+        click.echo(exc.ctx.get_help())
         return exc.exit_code
     except click.exceptions.Abort:
         click.echo("rotorreg: error: aborted", err=True)
