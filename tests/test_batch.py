@@ -420,6 +420,7 @@ def test_ctrl_c_records_what_is_done_and_exits_130(tmp_path):
 def test_a_pair_that_kills_its_worker_gets_an_error_record(tmp_path, monkeypatch):
     import rotorreg.pipeline as align_module
     from rotorreg import batch
+    from rotorreg.batch import local
 
     rng = np.random.default_rng(12)
     manifest, ids = _pairs_manifest(tmp_path, 20, rng)
@@ -436,8 +437,8 @@ def test_a_pair_that_kills_its_worker_gets_an_error_record(tmp_path, monkeypatch
 
     # fork, so that the workers inherit the patched function
     monkeypatch.setattr(align_module, "align_files", align_or_die)
-    monkeypatch.setattr(batch, "START_METHOD", "fork")
-    summary = batch.run_batch(manifest, tmp_path / "r.jsonl", jobs=2, options={})
+    monkeypatch.setattr(local, "START_METHOD", "fork")
+    summary = batch.run(manifest, tmp_path / "r.jsonl", jobs=2)
     assert (summary.ok, summary.failed) == (20, 1)
     recs = by_id(read_results(tmp_path / "r.jsonl"))
     assert set(recs) == set(ids) | {"crash"}
@@ -488,17 +489,93 @@ def test_jobs_2_gives_the_same_records_as_jobs_1(tmp_path):
 # in-process: the progress bar and the summary object
 
 
-def test_progress_bar_and_summary_in_process(tmp_path, capsys):
-    from rotorreg.batch import run_batch
+def test_progress_callback_bar_and_summary_in_process(tmp_path, capsys):
+    from rotorreg.batch import run
+    from rotorreg_cli.progress import ProgressBar
 
     rng = np.random.default_rng(10)
     manifest, ids = _pairs_manifest(tmp_path, 5, rng)
-    summary = run_batch(manifest, tmp_path / "r.jsonl", jobs=1, options={}, progress=True)
-    assert (summary.ok, summary.failed, summary.skipped) == (5, 0, 0)
-    assert summary.text.startswith("batch: 5 ok, 0 failed, 0 skipped in ")
-    err = capsys.readouterr().err
-    assert "\r[" in err and "5/5" in err and err.endswith("\n")
+    with open(manifest, "a") as fh:
+        fh.write("broken,k0_s.ply,nothere.ply\n")
+    calls = []
+    summary = run(manifest, tmp_path / "r.jsonl", jobs=1, progress=lambda *a: calls.append(a))
+    assert (summary.ok, summary.failed, summary.skipped) == (5, 1, 0)
+    assert summary.text.startswith("batch: 5 ok, 1 failed, 0 skipped in ")
+    # once at the start, then once per record: (done, total, failed)
+    assert calls[0] == (0, 6, 0) and calls[-1] == (6, 6, 1) and len(calls) == 7
+    assert [c[0] for c in calls] == list(range(7))
+    assert capsys.readouterr() == ("", "")          # the library itself prints nothing
 
-    summary = run_batch(manifest, tmp_path / "r.jsonl", jobs=1, options={}, progress=False, resume=True)
-    assert (summary.ok, summary.failed, summary.skipped) == (0, 0, 5)
-    assert capsys.readouterr().err == ""
+    # the command line's bar draws from the same callback
+    bar = ProgressBar()
+    summary = run(manifest, tmp_path / "r.jsonl", jobs=1, progress=bar)
+    bar.close()
+    err = capsys.readouterr().err
+    assert "\r[" in err and "6/6, 1 failed" in err and err.endswith("\n")
+
+    summary = run(manifest, tmp_path / "r.jsonl", jobs=1, resume=True)
+    assert (summary.ok, summary.failed, summary.skipped) == (0, 1, 5)
+    assert capsys.readouterr() == ("", "")
+
+
+def test_contradicting_engine_arguments_are_usage_errors(tmp_path):
+    from rotorreg.batch import run
+    from rotorreg.errors import UsageError
+
+    rng = np.random.default_rng(13)
+    manifest, _ = _pairs_manifest(tmp_path, 1, rng)
+    results = tmp_path / "r.jsonl"
+    for kwargs, fragment in (({"engine": "spark"}, "'local', 'dask'"),
+                             ({"scheduler": "tcp://127.0.0.1:1"}, "engine='dask'"),
+                             ({"engine": "dask"}, "scheduler address"),
+                             ({"engine": "dask", "scheduler": "tcp://127.0.0.1:1", "jobs": 2}, "-j/--jobs")):
+        with pytest.raises(UsageError, match=fragment):
+            run(manifest, results, **kwargs)
+    assert not results.exists()
+
+
+_NO_NUMPY = """
+import sys, types, importlib.util
+from pathlib import Path
+{bypass}
+import rotorreg.batch
+assert 'numpy' not in sys.modules, 'import rotorreg.batch loaded numpy'
+{run}
+"""
+
+# rotorreg/__init__ bypassed: a bare package object, so that only rotorreg.batch's own imports count
+_BYPASS = """
+spec = importlib.util.find_spec('rotorreg')
+pkg = types.ModuleType('rotorreg')
+pkg.__path__ = list(spec.submodule_search_locations)
+pkg.__version__ = '0'
+sys.modules['rotorreg'] = pkg
+"""
+
+_RUN_LOCAL = """
+summary = rotorreg.batch.run(sys.argv[1], sys.argv[2], jobs=2)
+assert (summary.ok, summary.failed) == (4, 0), summary
+assert 'numpy' not in sys.modules, 'the local engine loaded numpy in the parent'
+assert 'dask' not in sys.modules and 'distributed' not in sys.modules
+"""
+
+
+def test_the_batch_package_and_the_local_parent_load_no_numpy(tmp_path):
+    rng = np.random.default_rng(14)
+    manifest, _ = _pairs_manifest(tmp_path, 4, rng)
+    code = _NO_NUMPY.format(bypass=_BYPASS, run=_RUN_LOCAL)
+    env = dict(os.environ, ROTORREG_BATCH_START_METHOD="forkserver")   # workers import the real rotorreg
+    proc = subprocess.run([sys.executable, "-c", code, str(manifest), str(tmp_path / "r.jsonl")], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert len(read_results(tmp_path / "r.jsonl")) == 4
+
+
+# rotorreg/__init__ still imports numpy eagerly (rotorreg.register); it is being made lazy (PEP 562).
+# Until then only this assertion fails; the test above checks rotorreg.batch's own imports.
+@pytest.mark.xfail(reason="rotorreg/__init__.py imports numpy eagerly until it is made lazy (PEP 562)",
+                   strict=False)
+def test_import_rotorreg_batch_loads_no_numpy():
+    code = "import rotorreg.batch, sys; assert 'numpy' not in sys.modules"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr

@@ -116,7 +116,10 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
 @click.option("-o", "--output", "results", required=True, type=click.Path(dir_okay=False),
               help="Results file: one JSON object per pair (JSON Lines), written line by line.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
-              help="Parallel worker processes [default: the number of cores].")
+              help="Parallel worker processes on this machine [default: the number of cores].")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run the pairs on the workers of this Dask scheduler (tcp://HOST:8786) instead; needs "
+                   "rotorreg[dask], and every worker must see the files at the same paths.")
 @click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
 @click.option("--method", type=click.Choice(METHODS), default="rotor", show_default=True, help="As for align.")
 @click.option("--scale", is_flag=True, help="As for align.")
@@ -126,8 +129,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
 @click.option("--drop-invalid", is_flag=True, help="As for align.")
 @click.option("--allow-degenerate", is_flag=True, help="As for align.")
 @click.pass_context
-def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_threshold, invert, drop_invalid,
-          allow_degenerate):
+def batch(ctx, manifest, results, jobs, scheduler, resume, method, scale, robust, inlier_threshold, invert,
+          drop_invalid, allow_degenerate):
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
@@ -137,17 +140,36 @@ def batch(ctx, manifest, results, jobs, resume, method, scale, robust, inlier_th
     with the message and the exit code align would have given. --resume keeps earlier records
     (errors included) and runs only the pairs that have none.
     """
-    from rotorreg.batch import run_batch
+    from rotorreg.batch import BatchInterrupted, run
 
-    summary = run_batch(
-        manifest,
-        results,
-        jobs=jobs,
-        resume=resume,
-        options=dict(method=method, scale=scale, robust=robust, inlier_threshold=inlier_threshold,
-                     invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate),
-        progress=sys.stderr.isatty(),
-    )
+    from .progress import ProgressBar, interrupt_notice
+
+    if scheduler is not None and not _debug_requested(sys.argv):
+        import logging
+
+        # distributed logs to stderr unless the root logger has a handler; errors reach us as exceptions
+        logging.getLogger().addHandler(logging.NullHandler())
+        logging.captureWarnings(True)
+    bar = ProgressBar()
+    try:
+        with interrupt_notice(bar):
+            summary = run(
+                manifest,
+                results,
+                engine="local" if scheduler is None else "dask",
+                jobs=jobs,
+                scheduler=scheduler,
+                resume=resume,
+                options=dict(method=method, scale=scale, robust=robust, inlier_threshold=inlier_threshold,
+                             invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate),
+                progress=bar if sys.stderr.isatty() else None,
+            )
+    except BatchInterrupted as exc:
+        bar.close()
+        click.echo(f"rotorreg: {exc}", err=True)
+        raise
+    finally:
+        bar.close()
     click.echo(summary.text)
     if summary.failed:
         ctx.exit(1)

@@ -1,0 +1,270 @@
+"""The results file of a batch: one JSON line per pair, written by the parent process only.
+
+Each record is one ``os.write`` of the complete line to a file opened with ``O_APPEND`` (fsync-ed
+every few records, every second and at the end), so after a crash or ``kill -9`` every line is
+complete or absent. Resuming drops a trailing partial line and skips the pairs whose id already has
+a record (ok or error). Each id is written at most once per run, whatever an engine delivers twice.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+from ..errors import FileError, UsageError
+from ..files import _fsync_dir, same_file
+from .manifest import INPUT_FIELDS, PATH_FIELDS, one_line
+
+__all__ = ["BatchSummary", "BatchInterrupted", "ResultsWriter", "Tally", "check_results_path",
+           "check_results_against_pairs", "read_done"]
+
+_SYNC_EVERY = 16            # fsync the results after this many records...
+_SYNC_SECONDS = 1.0         # ...or this many seconds, whichever comes first
+
+
+@dataclass
+class BatchSummary:
+    """What a batch run did.
+
+    ``ok`` and ``skipped`` count the pairs aligned by this run and the pairs skipped by ``--resume``
+    because they already had an ok record; ``failed`` counts every pair of the manifest whose record
+    is an error, including error records kept from an earlier run (``failed_before`` of them), so
+    ``ok + failed + skipped`` is the number of pairs and ``failed == 0`` means every pair succeeded.
+    """
+
+    ok: int
+    failed: int
+    skipped: int
+    seconds: float
+    results: str
+    failed_before: int = 0
+    failed_ids: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    @property
+    def total(self) -> int:
+        return self.ok + self.failed + self.skipped
+
+    @property
+    def text(self) -> str:
+        line = (f"batch: {self.ok} ok, {self.failed} failed, {self.skipped} skipped in {self.seconds:.1f} s "
+                f"(results in {self.results})")
+        extra = []
+        if self.failed_ids:
+            shown = ", ".join(self.failed_ids[:5]) + (", ..." if len(self.failed_ids) > 5 else "")
+            extra.append(f"failed ids: {shown} (see their error records)")
+        extra += self.notes
+        return line + ("\n  " + "; ".join(extra) if extra else "")
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a batch; the records finished so far are in the results file (fsync-ed).
+
+    ``recorded`` of the ``todo`` pairs of this run have a record; running again with ``resume=True``
+    does the rest.
+    """
+
+    def __init__(self, recorded: int, todo: int, results: str):
+        self.recorded, self.todo, self.results = recorded, todo, results
+        super().__init__(f"batch interrupted: {recorded} of {todo} pairs recorded in {results}; run the same "
+                         f"command with --resume to do the rest")
+
+
+class Tally:
+    """Writes each pair's record once (the first one delivered wins), counts, and reports progress.
+
+    Parameters
+    ----------
+    writer : ResultsWriter
+        Where the lines go.
+    total : int
+        Pairs this run has to record.
+    progress : callable or None
+        ``progress(done, total, failed)`` after each new record (and once at the start).
+    """
+
+    def __init__(self, writer, total, progress=None):
+        self.writer, self.total, self.progress = writer, total, progress
+        self.ok = self.failed = 0
+        self.failed_ids = []
+        self.seen = set()
+        if progress is not None:
+            progress(0, total, 0)
+
+    @property
+    def done(self) -> int:
+        return self.ok + self.failed
+
+    def record(self, pair_id, status, line: bytes) -> bool:
+        """Write one pair's line unless that id was already written; True when written."""
+        if pair_id in self.seen:
+            return False
+        self.writer.write(line)
+        self.seen.add(pair_id)
+        if status == "ok":
+            self.ok += 1
+        else:
+            self.failed += 1
+            self.failed_ids.append(pair_id)
+        if self.progress is not None:
+            self.progress(self.done, self.total, self.failed)
+        return True
+
+    def record_error(self, pair, message, exit_code=1) -> bool:
+        """Write an error record for ``pair`` (a manifest pair dict)."""
+        return self.record(pair["id"], "error", error_line(pair, message, exit_code))
+
+
+def error_record(pair, message, exit_code) -> dict:
+    """The error record of a pair: ``id, status, error, exit_code, source, target``."""
+    return {"id": pair["id"], "status": "error", "error": message, "exit_code": exit_code,
+            "source": pair["source"], "target": pair["target"]}
+
+
+def error_line(pair, message, exit_code=1) -> bytes:
+    return (json.dumps(error_record(pair, message, exit_code)) + "\n").encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------
+# the file
+
+
+def check_results_path(results, manifest):
+    """Refuse (``UsageError``) a results path that is a directory, in a missing folder, or the manifest."""
+    if os.path.isdir(results):
+        raise UsageError(f"--output {results}: is a directory, expected a file path")
+    folder = os.path.dirname(os.path.abspath(results))
+    if not os.path.isdir(folder):
+        raise UsageError(f"--output {results}: the folder {os.path.dirname(results) or '.'!r} does not exist")
+    if same_file(results, manifest):
+        raise UsageError(f"--output {results}: is the manifest; rotorreg never writes over an input")
+
+
+def check_results_against_pairs(results, pairs):
+    """Refuse (``UsageError``) a results path that is an input or output file of a pair (links followed)."""
+    real = os.path.realpath(results)
+    try:
+        st = os.stat(results)
+    except OSError:
+        st = None
+    hardlinked = st is not None and st.st_nlink > 1
+    for pair in pairs:
+        for name in PATH_FIELDS:
+            p = pair[name]
+            if p is None:
+                continue
+            same = os.path.realpath(p) == real
+            if not same and hardlinked:
+                try:
+                    ps = os.stat(p)
+                    same = (ps.st_dev, ps.st_ino) == (st.st_dev, st.st_ino)
+                except OSError:
+                    pass
+            if same:
+                kind = "input" if name in INPUT_FIELDS else "output"
+                raise UsageError(f"--output {results}: is the {name} {kind} of pair {pair['id']!r} "
+                                 f"(manifest line {pair['line']}); the results need a file of their own")
+
+
+def read_done(results):
+    """``({id: status}, dropped_partial_line)`` from an existing results file; truncates a partial last line."""
+    try:
+        fh = open(results, "rb+")
+    except FileNotFoundError:
+        return {}, False
+    except OSError as exc:
+        raise FileError(results, f"cannot open the results to resume: "
+                                           f"{exc.strerror or one_line(exc)}") from exc
+    with fh:
+        done = {}
+        complete = 0            # bytes up to the end of the last complete line
+        dropped = False
+        for number, line in enumerate(fh, 1):
+            if not line.endswith(b"\n"):
+                dropped = True  # the trailing partial line of an interrupted write
+                break
+            complete += len(line)
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                rec = None
+            if not isinstance(rec, dict) or "id" not in rec or rec.get("status") not in ("ok", "error"):
+                raise FileError(results, f"line {number}: not a rotorreg batch record (JSON with id and "
+                                                   f"status); run without --resume to replace the file")
+            done[str(rec["id"])] = rec["status"]
+        if dropped:
+            fh.truncate(complete)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return done, dropped
+
+
+class ResultsWriter:
+    """Appends complete lines with one ``os.write`` each; fsync every few records, every second and on close.
+
+    Parameters
+    ----------
+    path : str
+        The results file.
+    truncate : bool
+        Start an empty file (a new run) rather than append (resume).
+    """
+
+    def __init__(self, path, truncate):
+        self.path = path
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
+        if truncate:
+            flags |= os.O_TRUNC
+        try:
+            self.fd = os.open(path, flags, 0o666)
+        except OSError as exc:
+            raise FileError(path, f"cannot write the results: "
+                                            f"{exc.strerror or one_line(exc)}") from exc
+        _fsync_dir(os.path.dirname(os.path.abspath(path)))   # the new file's name survives a power cut too
+        self.written = 0
+        self._syncable = True
+        self._pending = 0
+        self._last_sync = time.monotonic()
+
+    def write(self, line: bytes) -> None:
+        try:
+            n = os.write(self.fd, line)
+            while n < len(line):            # only on a short write (disk nearly full): finish the line
+                line = line[n:]
+                n = os.write(self.fd, line)
+        except OSError as exc:
+            raise FileError(self.path, f"cannot write the results: "
+                                                 f"{exc.strerror or one_line(exc)}") from exc
+        self.written += 1
+        self._pending += 1
+        if self._pending >= _SYNC_EVERY or time.monotonic() - self._last_sync >= _SYNC_SECONDS:
+            self.sync()
+
+    def sync(self) -> None:
+        if self._pending and self._syncable:
+            try:
+                os.fsync(self.fd)
+            except OSError as exc:
+                if exc.errno in (errno.EINVAL, errno.ENOTSUP, errno.EROFS):   # a pipe or device: nothing to sync
+                    self._syncable = False
+                    return
+                raise FileError(self.path, f"cannot write the results: "
+                                                     f"{exc.strerror or one_line(exc)}") from exc
+        self._pending = 0
+        self._last_sync = time.monotonic()
+
+    def close(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            self.sync()
+        finally:
+            os.close(self.fd)
+            self.fd = None
+
+

@@ -1,0 +1,93 @@
+"""What a worker runs: align one pair, or a chunk of pairs, into complete result lines.
+
+The same functions run in a local worker process, in a Dask worker, or in the parent with one job;
+they never raise for a bad pair (its record is an error record) and return bytes ready to append.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+from .manifest import one_line
+from .results import error_record
+
+__all__ = ["align_pair", "align_chunk", "THREAD_VARS", "one_blas_thread"]
+
+#: Environment variables set to 1 (unless already set) for worker processes: one BLAS thread each.
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def align_pair(pair, options):
+    """Align one manifest pair.
+
+    Parameters
+    ----------
+    pair : dict
+        A pair of :func:`~rotorreg.batch.manifest.read_manifest`.
+    options : dict
+        Keyword arguments of :func:`rotorreg.pipeline.align_files` shared by all pairs.
+
+    Returns
+    -------
+    status : str
+        ``"ok"`` or ``"error"``.
+    line : bytes
+        The complete JSON line of the record, newline included. Never raises an ``Exception``.
+    """
+    from ..errors import RotorregError
+
+    try:
+        from ..pipeline import align_files
+
+        report = align_files(
+            pair["source"], pair["target"],
+            output=pair["output"], matrix_out=pair["matrix_out"], aligned=pair["aligned"],
+            rerun=pair["rerun"], inliers_out=pair["inliers_out"],
+            correspondences=pair["correspondences"], weights=pair["weights"],
+            **options,
+        )
+        rec = {"id": pair["id"], "status": "ok"}
+        rec.update(report.data)
+        rec["id"], rec["status"] = pair["id"], "ok"
+        rec["warnings"] = [one_line(w) for w in report.warnings]
+    except RotorregError as exc:
+        code = getattr(exc, "exit_code", 1)
+        rec = error_record(pair, one_line(exc), code if code in (1, 2, 3) else 1)
+    except Exception as exc:  # noqa: BLE001 - one bad pair never stops the others
+        rec = error_record(pair, f"internal error: {type(exc).__name__}: {one_line(exc)}", 1)
+    return rec["status"], (json.dumps(rec) + "\n").encode("utf-8")
+
+
+def align_chunk(chunk, options):
+    """Worker task: ``(seconds, [(id, status, line), ...])`` for a list of pairs."""
+    t0 = time.perf_counter()
+    out = [(pair["id"],) + align_pair(pair, options) for pair in chunk]
+    return time.perf_counter() - t0, out
+
+
+_limited = False
+
+
+def one_blas_thread():
+    """Limit this worker process to one BLAS thread (it runs one pair per thread), once.
+
+    Before numpy is imported the thread variables suffice; afterwards threadpoolctl (when installed)
+    limits the loaded BLAS, unless the user set the variables. Dask's nanny sets them for its workers.
+    """
+    global _limited
+    if _limited:
+        return
+    _limited = True
+    if "numpy" not in sys.modules:
+        for var in THREAD_VARS:
+            os.environ.setdefault(var, "1")
+    elif not any(var in os.environ for var in THREAD_VARS):
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:
+            return
+        threadpool_limits(limits=1, user_api="blas")
