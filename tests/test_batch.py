@@ -126,11 +126,13 @@ def test_csv_manifest_relative_paths_and_per_pair_outputs(tmp_path):
         target = rio.load(data / "scans" / f"p{i}_t.ply").points
         np.testing.assert_allclose(aligned, target, atol=1e-3)
 
-    # the record is exactly what `rotorreg align --json` prints for the same pair
-    single = run("align", "data/scans/p0_s.ply", "data/scans/p0_t.ply", "--json", cwd=tmp_path)
+    # the record is exactly what `rotorreg align --json` prints for the same pair (records name files by
+    # absolute path, whatever the working directory)
+    single = run("align", data / "scans" / "p0_s.ply", data / "scans" / "p0_t.ply", "--json", cwd=tmp_path)
     assert single.returncode == 0, single.stderr
     expected = json.loads(single.stdout)
     rec = recs["pair-0"]
+    assert rec["source"]["path"] == str(data / "scans" / "p0_s.ply")   # the manifest was given relative
     assert {k: v for k, v in rec.items() if k not in ("id", "status", "warnings")} == expected
 
 

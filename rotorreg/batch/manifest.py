@@ -6,8 +6,9 @@ is ``{``). Columns/keys: ``source``, ``target`` (required); ``id``, ``correspond
 ``output``, ``matrix_out``, ``aligned``, ``rerun``, ``inliers_out`` (optional; an empty CSV cell or a
 JSON ``null``/``""`` means absent). A pair without an id gets its 1-based line number in the manifest
 (CSV: the header is line 1) as id; ids must be unique. Relative paths are relative to the manifest's
-folder. Any problem with the manifest itself is a :class:`~rotorreg.errors.FileError` naming the
-manifest and the line; a missing or bad *pair* file is that pair's error record, later.
+folder, and the pairs (so the records) carry absolute paths, the same whatever the working directory
+or the engine. Any problem with the manifest itself is a :class:`~rotorreg.errors.FileError` naming
+the manifest and the line; a missing or bad *pair* file is that pair's error record, later.
 """
 
 from __future__ import annotations
@@ -148,7 +149,7 @@ def read_manifest(manifest) -> list[dict]:
     -------
     list of dict
         One dict per pair with ``id``, ``line``, ``explicit_id`` and every field of :data:`FIELDS`
-        (paths joined to the manifest's folder, absent ones ``None``).
+        (absolute paths: joined to the manifest's folder; absent ones ``None``).
 
     Raises
     ------
@@ -177,7 +178,7 @@ def read_manifest(manifest) -> list[dict]:
     if not rows:
         raise FileError(path, "empty manifest: no pairs listed")
 
-    base = os.path.dirname(path)
+    base = os.path.dirname(os.path.abspath(path))    # absolute: any engine's workers read the same files
     pairs, ids, outputs = [], {}, {}
     for line, rec in rows:
         for name in REQUIRED_FIELDS:
