@@ -145,11 +145,14 @@ BATCH_EXIT_CODES = EXIT_CODES.replace(
 @click.option("-o", "--output", "results", required=True, type=click.Path(dir_okay=False),
               help="Results file: one JSON object per pair (JSON Lines), written line by line.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
-              help="Parallel worker processes [default: the number of cores].")
+              help="Parallel worker processes on this machine [default: the number of cores].")
+@click.option("--scheduler", metavar="ADDRESS",
+              help="Run the pairs on the workers of this Dask scheduler (tcp://HOST:8786) instead; needs "
+                   "rotorreg[dask], and every worker must see the files at the same paths.")
 @click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
 @estimation_options
 @click.pass_context
-def batch(ctx, manifest, results, jobs, resume, **estimation):
+def batch(ctx, manifest, results, jobs, scheduler, resume, **estimation):
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
@@ -159,16 +162,35 @@ def batch(ctx, manifest, results, jobs, resume, **estimation):
     with the message and the exit code align would have given. --resume keeps earlier records
     (errors included) and runs only the pairs that have none.
     """
-    from rotorreg.batch import run_batch
+    from rotorreg.batch import BatchInterrupted, run
 
-    summary = run_batch(
-        manifest,
-        results,
-        jobs=jobs,
-        resume=resume,
-        options=estimation,
-        progress=sys.stderr.isatty(),
-    )
+    from .progress import ProgressBar, interrupt_notice
+
+    if scheduler is not None and not _debug_requested(sys.argv):
+        import logging
+
+        # distributed logs to stderr unless the root logger has a handler; errors reach us as exceptions
+        logging.getLogger().addHandler(logging.NullHandler())
+        logging.captureWarnings(True)
+    bar = ProgressBar()
+    try:
+        with interrupt_notice(bar):
+            summary = run(
+                manifest,
+                results,
+                engine="local" if scheduler is None else "dask",
+                jobs=jobs,
+                scheduler=scheduler,
+                resume=resume,
+                options=estimation,
+                progress=bar if sys.stderr.isatty() else None,
+            )
+    except BatchInterrupted as exc:
+        bar.close()
+        click.echo(f"rotorreg: {exc}", err=True)
+        raise
+    finally:
+        bar.close()
     click.echo(summary.text)
     if summary.failed:
         ctx.exit(1)
