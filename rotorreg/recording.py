@@ -11,21 +11,32 @@ or a :class:`NullRecording` (same methods, all doing nothing) from :func:`open_r
 ``rerun`` is imported only when a real recording is opened, so ``import rotorreg.recording`` stays
 cheap. Written against rerun-sdk 0.41.
 
-Entities written by :func:`log_alignment` (all static, i.e. on every timeline):
+The scene (:func:`log_alignment`, and one step per pair of :class:`BatchRecording`):
 
-==========================  ==================================================================
-``world``                   ``ViewCoordinates`` (right-handed, Z up)
-``world/source``            the source before alignment, grey-blue (``Points3D`` or ``Mesh3D``)
-``world/target``            the target, orange (``Points3D`` or ``Mesh3D``)
-``world/aligned``           ``transform.apply(source)``, coloured by residual magnitude
-``world/correspondences``   ``LineStrips3D`` from aligned source points to their target points
-``world/transform``         ``Transform3D`` plus ``TransformAxes3D`` (the source frame's axes)
-``summary``                 ``TextDocument`` (markdown), if a summary is given
-==========================  ==================================================================
+===========================  =================================================================
+``scene``                    ``ViewCoordinates`` (the ``up`` axis) and ``Transform3D``: the shift
+                             (true coordinates = logged coordinates + shift)
+``scene/source``             the source in its own pose, blue (``Points3D`` or ``Mesh3D``)
+``scene/target``             the target, orange (``Points3D`` or ``Mesh3D``); dimmed in *after*
+``scene/aligned``            ``T(source)`` as points, coloured by residual (robust: ``.../inliers``
+                             and ``.../outliers``, magenta)
+``scene/correspondences``    ``LineStrips3D`` source → target (subsampled)
+``scene/axes/source``        ``Arrows3D``: the source frame's axes at the source centroid
+``scene/axes/aligned``       ``Arrows3D``: the same axes mapped by ``T`` (at the aligned centroid)
+``scene/labels/before|after``  names of the layers, drawn in their colours in each view
+``residuals/bars|scale|ticks``  the colour scale: a histogram of residuals in the colours of
+                             ``scene/aligned``, with numbers (a 2D view)
+``summary``                  ``TextDocument``: a markdown table (transform, metrics, colours)
+``metrics/*``                (batch only) ``Scalars`` per pair on the ``pair`` timeline
+===========================  =================================================================
+
+The blueprint shows *before* (source, target, correspondences) and *after* (target dimmed,
+aligned) side by side with one camera framing, the summary and the colour scale under them.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import uuid
 import weakref
@@ -38,11 +49,22 @@ from .errors import DependencyError, FileError, InputError
 __all__ = [
     "Recording",
     "NullRecording",
+    "BatchRecording",
     "open_recording",
     "log_alignment",
     "residual_colors",
+    "default_up",
+    "check_up",
+    "global_shift",
+    "UP_AXES",
+    "FORMAT_UP",
+    "DEFAULT_MAX_POINTS",
+    "RESIDUAL_RANGE_FRACTION",
     "SOURCE_COLOR",
     "TARGET_COLOR",
+    "TARGET_DIM_COLOR",
+    "ALIGNED_COLOR",
+    "OUTLIER_COLOR",
     "LINE_COLOR",
     "NAN_COLOR",
 ]
@@ -50,22 +72,42 @@ __all__ = [
 APPLICATION_ID = "rotorreg"
 _INSTALL_HINT = "install it with `pip install 'rerun-sdk>=0.41,<0.42'`"
 
-SOURCE_COLOR = (122, 143, 178)   # grey-blue: the source before alignment
+SOURCE_COLOR = (66, 133, 244)    # blue: the source before alignment
 TARGET_COLOR = (255, 140, 26)    # orange: the target
+TARGET_DIM_COLOR = (150, 85, 25, 150)  # the target in the *after* view, under the aligned points (alpha)
+ALIGNED_COLOR = (33, 145, 140)   # teal: the aligned source at residual 0 (bottom of the scale)
+OUTLIER_COLOR = (255, 0, 255)    # magenta: pairs a robust fit rejected
 LINE_COLOR = (160, 160, 160)     # correspondences
-NAN_COLOR = (255, 0, 255)        # residuals that are NaN (stands out against the viridis ramp)
+NAN_COLOR = (128, 128, 128)      # residuals that are NaN
+_AXIS_COLORS = ((230, 60, 60), (60, 200, 60), (80, 110, 255))  # x, y, z
 
-# Nine stops of matplotlib's viridis (perceptually uniform, colour-blind friendly), sRGB 0-255.
-_VIRIDIS = np.array(
+#: Largest number of points logged per layer (source, target, aligned); more are evenly subsampled.
+DEFAULT_MAX_POINTS = 1_000_000
+#: The residual colour scale runs from 0 to this fraction of the target's bounding-box diagonal.
+RESIDUAL_RANGE_FRACTION = 0.01
+
+#: Values of ``up`` (``"+x"`` etc. are accepted too).
+UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
+#: The up axis assumed per file format (suffix without the dot); others (npy, txt, csv) have none.
+FORMAT_UP = {
+    "gltf": "y", "glb": "y",                 # glTF: +Y up by the specification
+    "ply": "y", "obj": "y", "off": "y",      # Blender's exporters (Y up), MeshLab, the Stanford scans
+    "stl": "z",                              # CAD and 3D printing: Z is the build direction
+    "pcd": "z", "xyz": "z", "xyzn": "z", "xyzrgb": "z", "pts": "z",  # lidar, survey, robotics
+    "las": "z", "laz": "z", "e57": "z",
+}
+_UP_VIEW = {"x": "RIGHT_HAND_X_UP", "-x": "RIGHT_HAND_X_DOWN", "y": "RIGHT_HAND_Y_UP",
+            "-y": "RIGHT_HAND_Y_DOWN", "z": "RIGHT_HAND_Z_UP", "-z": "RIGHT_HAND_Z_DOWN"}
+
+# The upper half of matplotlib's viridis (perceptually uniform, colour-blind friendly), sRGB 0-255:
+# bright enough on the viewer's dark background at 0, brightest (yellow) at the top of the scale.
+_RAMP = np.array(
     [
-        [68, 1, 84],
-        [72, 40, 120],
-        [62, 74, 137],
-        [49, 104, 142],
-        [38, 130, 142],
-        [31, 158, 137],
-        [53, 183, 121],
-        [110, 206, 88],
+        [33, 145, 140],
+        [34, 168, 132],
+        [68, 190, 112],
+        [122, 209, 81],
+        [189, 223, 38],
         [253, 231, 37],
     ],
     dtype=np.float64,
@@ -126,8 +168,9 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if faces.size:
         tri = v[faces.astype(np.intp)]
         fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        for k in range(3):
-            np.add.at(normals, faces[:, k].astype(np.intp), fn)
+        idx = faces.astype(np.intp).ravel()
+        for j in range(3):  # bincount: much faster than np.add.at on big meshes
+            normals[:, j] = np.bincount(idx, weights=np.repeat(fn[:, j], 3), minlength=len(v))
     with np.errstate(invalid="ignore", divide="ignore"):
         length = np.linalg.norm(normals, axis=1, keepdims=True)
         normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
@@ -143,41 +186,105 @@ def _single_transform(transform):
 
 
 # --------------------------------------------------------------------------------------------------
-# colour map
+# colour map, up axis, shift
 # --------------------------------------------------------------------------------------------------
-def residual_colors(residuals, *, vmax=None) -> np.ndarray:
-    """``(N, 3)`` uint8 viridis colours of residual magnitudes (dark purple = 0, yellow = ``vmax``).
-
-    ``residuals`` is ``(N,)`` (magnitudes, the absolute value is used) or ``(N, 3)`` (vectors,
-    their Euclidean norm is used). ``vmax`` defaults to the 99th percentile of the finite
-    magnitudes, so a few outliers do not flatten the ramp; larger values (and ``+inf``) saturate.
-    All-zero residuals are all dark purple; NaN residuals get :data:`NAN_COLOR`.
-    """
+def _magnitudes(residuals) -> np.ndarray:
     r = np.asarray(residuals, dtype=np.float64)
     if r.ndim == 2 and r.shape[1] == 3:
-        m = np.sqrt(np.sum(r * r, axis=1)) if r.size else np.zeros(r.shape[0])
-    elif r.ndim == 1:
-        m = np.abs(r)
-    else:
-        raise InputError(f"expected `residuals` to have shape (N,) or (N, 3), got {r.shape}")
+        return np.sqrt(np.sum(r * r, axis=1)) if r.size else np.zeros(r.shape[0])
+    if r.ndim == 1:
+        return np.abs(r)
+    raise InputError(f"expected `residuals` to have shape (N,) or (N, 3), got {r.shape}")
+
+
+def _ramp(u: np.ndarray) -> np.ndarray:
+    """``u`` in [0, 1] → uint8 sRGB of the residual scale."""
+    x = np.clip(u, 0.0, 1.0) * (len(_RAMP) - 1)
+    i = np.minimum(x.astype(np.intp), len(_RAMP) - 2)
+    w = (x - i)[:, None]
+    return np.round(_RAMP[i] * (1.0 - w) + _RAMP[i + 1] * w).astype(np.uint8)
+
+
+def residual_colors(residuals, *, vmax=None) -> np.ndarray:
+    """``(N, 3)`` uint8 colours of residual magnitudes: :data:`ALIGNED_COLOR` (teal) at 0, yellow at ``vmax``.
+
+    ``residuals`` is ``(N,)`` (magnitudes, the absolute value is used) or ``(N, 3)`` (vectors,
+    their Euclidean norm is used). Larger values (and ``+inf``) saturate. ``vmax`` is an absolute
+    value in the data's units; it defaults to the largest finite magnitude. All-zero residuals (or
+    ``vmax`` 0) are all teal; NaN residuals get :data:`NAN_COLOR`.
+    """
+    m = _magnitudes(residuals)
     nan = np.isnan(m)
-    finite = m[np.isfinite(m)]
     if vmax is None:
-        vmax = float(np.percentile(finite, 99.0)) if finite.size else 0.0
-        if not vmax > 0 and finite.size:
-            vmax = float(finite.max())
+        finite = m[np.isfinite(m)]
+        vmax = float(finite.max()) if finite.size else 0.0
     vmax = float(vmax)
     if vmax > 0 and np.isfinite(vmax):
-        u = np.clip(np.where(nan, 0.0, m) / vmax, 0.0, 1.0)
+        with np.errstate(invalid="ignore"):
+            u = np.where(nan, 0.0, m) / vmax
     else:  # all zero (or nothing finite): everything at the bottom of the ramp
         u = np.where(np.isposinf(m), 1.0, 0.0)
-    x = u * (len(_VIRIDIS) - 1)
-    i = np.minimum(x.astype(np.intp), len(_VIRIDIS) - 2)
-    w = (x - i)[:, None]
-    rgb = _VIRIDIS[i] * (1.0 - w) + _VIRIDIS[i + 1] * w
-    out = np.round(rgb).astype(np.uint8)
+    out = _ramp(u)
     out[nan] = NAN_COLOR
     return out
+
+
+def check_up(up) -> str:
+    """The canonical name (``"x"`` … ``"-z"``) of an up axis; ``"+y"`` and upper case are accepted."""
+    u = str(up).strip().lower() if isinstance(up, str) else None
+    u = u[1:] if u and u.startswith("+") else u
+    if u not in UP_AXES:
+        raise InputError(f"expected `up` to be one of {', '.join(UP_AXES)}, got {up!r}")
+    return u
+
+
+def default_up(*formats) -> str:
+    """The up axis of the first format in :data:`FORMAT_UP` (e.g. the target's, then the source's), else ``"z"``."""
+    for f in formats:
+        up = FORMAT_UP.get(str(f or "").lower().lstrip("."))
+        if up is not None:
+            return up
+    return "z"
+
+
+def _up_vector(up: str) -> np.ndarray:
+    v = np.zeros(3)
+    v["xyz".index(up[-1])] = -1.0 if up.startswith("-") else 1.0
+    return v
+
+
+def _finite_rows(*clouds: np.ndarray) -> np.ndarray:
+    pts = np.concatenate([c for c in clouds if len(c)], axis=0) if any(len(c) for c in clouds) else np.zeros((0, 3))
+    return pts if np.isfinite(pts).all() else pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def _bounds(*clouds: np.ndarray):
+    """``(lo, hi)`` of the finite points, or ``None``."""
+    pts = _finite_rows(*clouds)
+    return (pts.min(axis=0), pts.max(axis=0)) if len(pts) else None
+
+
+def _needs_shift(bounds, shift) -> bool:
+    lo, hi = bounds
+    extent = float(np.linalg.norm(hi - lo)) or 1.0
+    return float(np.max(np.abs(np.r_[lo - shift, hi - shift]))) > 10.0 * extent
+
+
+def global_shift(*clouds, previous=None) -> np.ndarray:
+    """The shift subtracted from logged coordinates, so that float32 keeps their precision.
+
+    Zero (or ``previous``) while every finite coordinate is within 10× the bounding-box diagonal of
+    the origin (of ``previous``); otherwise the bounding-box centre rounded to a multiple of
+    ``10**floor(log10(diagonal))``, a round number such as ``(352000, 5648300, 100)``.
+    """
+    prev = np.zeros(3) if previous is None else np.asarray(previous, dtype=np.float64)
+    b = _bounds(*(np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in clouds))
+    if b is None or not _needs_shift(b, prev):
+        return prev.copy()
+    lo, hi = b
+    extent = float(np.linalg.norm(hi - lo))
+    grid = 10.0 ** math.floor(math.log10(extent)) if extent > 0 else 1.0
+    return np.round((lo + hi) / 2.0 / grid) * grid
 
 
 def _even_subsample(n: int, k: int) -> np.ndarray:
@@ -209,7 +316,7 @@ class Recording:
     Data goes to a temporary file in the same directory; :meth:`close` finishes it and moves it
     onto ``path`` atomically (``os.replace``). Used as a context manager, an exception inside the
     ``with`` block discards the temporary file and leaves an existing ``path`` untouched.
-    All ``log_*`` data is logged static (a single snapshot, no timeline).
+    ``log_*`` data is logged static (on every timeline) until :meth:`set_time` picks a timeline step.
 
     Raises :class:`~rotorreg.errors.DependencyError` if ``rerun`` cannot be imported and
     :class:`~rotorreg.errors.FileError` if the file cannot be created or Rerun logging is
@@ -239,13 +346,19 @@ class Recording:
             raise FileError(self.path, f"cannot create the recording: {e}") from e
         self._stream = stream
         self._closed = False
+        self._static = True
         self._finalizer = weakref.finalize(self, _abandon, stream, self._tmp_path)
 
     # --- logging ---------------------------------------------------------------------------
     def _log(self, entity_path: str, *archetypes) -> None:
         if self._closed:
             raise ValueError(f"recording {self.path} is already closed")
-        self._stream.log(entity_path, *archetypes, static=True, strict=True)
+        self._stream.log(entity_path, *archetypes, static=self._static, strict=True)
+
+    def set_time(self, timeline: str, sequence: int) -> None:
+        """Log what follows at ``timeline = sequence`` (a sequence timeline) instead of statically."""
+        self._stream.set_time(str(timeline), sequence=int(sequence))
+        self._static = False
 
     def log_points(self, entity_path: str, points, *, colors=None, radii=None) -> None:
         """``Points3D``: ``points`` ``(N, 3)``; ``colors`` one or ``(N, 3|4)``; ``radii`` scalar or ``(N,)``."""
@@ -308,18 +421,10 @@ class Recording:
             raise InputError(f"unknown view coordinates {name!r}, expected e.g. 'RIGHT_HAND_Z_UP'")
         self._log(entity_path, rr.ViewCoordinates(xyz=vc))
 
-    def send_blueprint(self, *, spatial_origin: str = "world", text_entity: str | None = None) -> None:
-        """Make the default layout: one 3D view of ``spatial_origin/**`` and, if given, a text view."""
+    def send_blueprint(self, blueprint) -> None:
+        """Make ``blueprint`` (a ``rerun.blueprint.Blueprint``) the recording's default layout."""
         if self._closed:
             raise ValueError(f"recording {self.path} is already closed")
-        import rerun.blueprint as rrb
-
-        views = [rrb.Spatial3DView(origin=spatial_origin, name="alignment")]
-        if text_entity is not None:
-            views.append(rrb.TextDocumentView(origin=text_entity, name="summary"))
-        layout = rrb.Horizontal(*views, column_shares=[3, 1]) if len(views) > 1 else views[0]
-        blueprint = rrb.Blueprint(layout, rrb.BlueprintPanel(expanded=False),
-                                  rrb.SelectionPanel(expanded=False), rrb.TimePanel(expanded=False))
         self._stream.send_blueprint(blueprint, make_active=True, make_default=True)
 
     # --- lifetime --------------------------------------------------------------------------
@@ -389,7 +494,10 @@ class NullRecording:
     def log_view_coordinates(self, entity_path, name="RIGHT_HAND_Z_UP") -> None:
         pass
 
-    def send_blueprint(self, *, spatial_origin="world", text_entity=None) -> None:
+    def set_time(self, timeline, sequence) -> None:
+        pass
+
+    def send_blueprint(self, blueprint) -> None:
         pass
 
     def close(self) -> None:
@@ -416,57 +524,488 @@ def open_recording(path) -> Recording | NullRecording:
 # --------------------------------------------------------------------------------------------------
 # the alignment scene
 # --------------------------------------------------------------------------------------------------
-def _axis_length(*clouds: np.ndarray) -> float:
-    pts = np.concatenate([c for c in clouds if len(c)], axis=0) if any(len(c) for c in clouds) else np.zeros((0, 3))
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) == 0:
-        return 1.0
-    diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
-    return 0.15 * diag if diag > 0 else 1.0
+_HIST_BINS = 16
+_CHUNK = 1 << 20
 
 
-def log_alignment(rec, source, target, transform, *, source_faces=None, target_faces=None,
-                  residuals=None, max_lines=2000, summary=None) -> None:
-    """Log a source/target pair and the transform aligning them (see the module docstring).
+def _fmt(v: float) -> str:
+    return "%.6g" % v
+
+
+def _vec(v) -> str:
+    return "(" + ", ".join("%.12g" % x for x in np.asarray(v, dtype=np.float64)) + ")"
+
+
+def _rgb(c) -> str:
+    return "rgb(%d, %d, %d)" % tuple(c[:3])
+
+
+def _residual_magnitudes(transform, src, tgt) -> np.ndarray:
+    """``|T(source) − target|`` per pair, in chunks (no full aligned copy of a big scan)."""
+    out = np.empty(len(src))
+    with np.errstate(invalid="ignore", over="ignore"):
+        for a in range(0, len(src), _CHUNK):
+            d = transform.apply(src[a:a + _CHUNK]) - tgt[a:a + _CHUNK]
+            out[a:a + _CHUNK] = np.sqrt(np.einsum("ij,ij->i", d, d))
+    return out
+
+
+def _diagonal(bounds) -> float:
+    return 0.0 if bounds is None else float(np.linalg.norm(bounds[1] - bounds[0]))
+
+
+class _Pair:
+    """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame)."""
+
+    def __init__(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
+                 inliers=None, max_lines=2000, max_points=DEFAULT_MAX_POINTS, up="z", shift=None,
+                 previous_shift=None, residual_range=None, summary=None, title=None):
+        src = np.asarray(source, dtype=np.float64)
+        tgt = np.asarray(target, dtype=np.float64)
+        if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
+            raise InputError(f"expected `source` and `target` of the same shape (N, 3), got {src.shape} and {tgt.shape}")
+        if int(max_lines) < 0:
+            raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
+        if int(max_points) < 1:
+            raise InputError(f"expected `max_points` >= 1, got {max_points}")
+        R, t, s = _single_transform(transform)
+        self.up = check_up(up)
+        n = self.n = len(src)
+        if residuals is None:
+            cached = getattr(transform, "residuals", None)
+            mags = np.asarray(cached) if isinstance(cached, np.ndarray) and cached.shape == (n,) else \
+                _residual_magnitudes(transform, src, tgt)
+        else:
+            mags = _magnitudes(residuals)
+            if mags.shape != (n,):
+                raise InputError(f"expected `residuals` with one entry per point ({n}), got shape {np.shape(residuals)}")
+        if inliers is None:
+            inliers = getattr(transform, "inliers", None)
+        if inliers is not None:
+            inliers = np.asarray(inliers, dtype=bool)
+            if inliers.shape != (n,):
+                raise InputError(f"expected `inliers` with one entry per point ({n}), got shape {inliers.shape}")
+        self.robust = getattr(transform, "robust", None)
+
+        # subsample (the same indices in all layers: they correspond by index)
+        self.subsampled = n > int(max_points)
+        idx = _even_subsample(n, int(max_points)) if self.subsampled else None
+        pick = (lambda a: a[idx]) if self.subsampled else (lambda a: a)
+        S, Q, m = pick(src), pick(tgt), pick(mags)
+        self.k = len(S)
+        self.faces = []
+        for name, faces, pts in (("source_faces", source_faces, src), ("target_faces", target_faces, tgt)):
+            self.faces.append(None if faces is None or self.subsampled else _faces(faces, len(pts)))
+        self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
+
+        # the shift, and everything in the shifted frame
+        bounds_st = _bounds(S, Q)
+        if shift is not None:
+            self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
+        else:
+            self.shift = global_shift(S, Q, previous=previous_shift)
+        with np.errstate(invalid="ignore", over="ignore"):
+            A = S @ (s * R).T + t
+        sh = self.shift
+        self.S = np.ascontiguousarray(S - sh, dtype=np.float32)
+        self.Q = np.ascontiguousarray(Q - sh, dtype=np.float32)
+        self.A = np.ascontiguousarray(A - sh, dtype=np.float32)
+        self.bounds = None if bounds_st is None else (bounds_st[0] - sh, bounds_st[1] - sh)
+
+        # residual scale
+        tb = _bounds(Q)
+        size = _diagonal(tb) or _diagonal(bounds_st)
+        if residual_range is not None:
+            self.vmax, self.range_rule = float(residual_range), "given"
+        elif self.robust is not None and self.robust.get("threshold"):
+            self.vmax, self.range_rule = float(self.robust["threshold"]), "the robust inlier threshold"
+        else:
+            self.vmax = RESIDUAL_RANGE_FRACTION * size
+            self.range_rule = f"{RESIDUAL_RANGE_FRACTION:.0%} of the target's bounding-box diagonal"
+        if not (self.vmax >= 0 and np.isfinite(self.vmax)):
+            raise InputError(f"expected `residual_range` > 0, got {residual_range}")
+        self.colors = residual_colors(m, vmax=self.vmax)
+        self.inliers = None if inliers is None else pick(inliers)
+        self.mags, self.all_inliers = mags, inliers
+
+        # correspondences: drawn from the source in its own pose to the target
+        li = _even_subsample(self.k, int(max_lines))
+        self.line_idx = li
+        # axes of the source frame at its centroid, and mapped by T
+        fs = _finite_rows(S)
+        c = fs.mean(axis=0) if len(fs) else np.zeros(3)
+        self.axis_length = 0.2 * (_diagonal(_bounds(S)) or 1.0)
+        self.c_src = c - sh
+        with np.errstate(invalid="ignore", over="ignore"):
+            self.c_al = s * (R @ c) + t - sh
+        self.R, self.t, self.s = R, t, s
+        self.transform = transform
+        self.size = size
+        self.summary, self.title = summary, title
+
+    # --- logging ---------------------------------------------------------------------------
+    def entities(self, rec):
+        """``[(entity_path, kind, archetype), ...]`` for the scene (kind: "points", "mesh" or "")."""
+        rr = rec._rr
+        out = [("scene", "", rr.ViewCoordinates(xyz=getattr(rr.ViewCoordinates, _UP_VIEW[self.up]))),
+               ("scene", "", rr.Transform3D(translation=self.shift))]
+        radius = rr.Radius.ui_points(2.0)
+        for path, P, faces, color in (("scene/source", self.S, self.faces[0], SOURCE_COLOR),
+                                      ("scene/target", self.Q, self.faces[1], TARGET_COLOR)):
+            if faces is not None:
+                out.append((path, "mesh", rr.Mesh3D(vertex_positions=P, triangle_indices=faces,
+                                                    vertex_normals=_vertex_normals(P, faces), albedo_factor=color)))
+            else:
+                out.append((path, "points", rr.Points3D(P, colors=color, radii=radius)))
+        if self.inliers is None:
+            out.append(("scene/aligned", "points", rr.Points3D(self.A, colors=self.colors, radii=radius)))
+        else:
+            ok = self.inliers
+            out.append(("scene/aligned/inliers", "points", rr.Points3D(self.A[ok], colors=self.colors[ok],
+                                                                       radii=radius)))
+            out.append(("scene/aligned/outliers", "points", rr.Points3D(self.A[~ok], colors=OUTLIER_COLOR,
+                                                                        radii=rr.Radius.ui_points(3.0))))
+        li = self.line_idx
+        if len(li):
+            lines = np.stack([self.S[li], self.Q[li]], axis=1)
+            if self.inliers is None:
+                colors = LINE_COLOR
+            else:
+                colors = np.where(self.inliers[li][:, None], np.array(LINE_COLOR), np.array(OUTLIER_COLOR))
+                colors = colors.astype(np.uint8)
+            out.append(("scene/correspondences", "", rr.LineStrips3D(lines, colors=colors,
+                                                                      radii=rr.Radius.ui_points(0.5))))
+        L = self.axis_length
+        M = self.s * self.R * L
+        out.append(("scene/axes/source", "", rr.Arrows3D(origins=np.tile(self.c_src, (3, 1)), vectors=np.eye(3) * L,
+                                                         colors=_AXIS_COLORS, labels=["x", "y", "z"])))
+        out.append(("scene/axes/aligned", "", rr.Arrows3D(origins=np.tile(self.c_al, (3, 1)), vectors=M.T,
+                                                          colors=_AXIS_COLORS, labels=["T x", "T y", "T z"])))
+        out += self._labels(rr)
+        out += self._scale(rr)
+        out.append(("summary", "", rr.TextDocument(self.markdown(), media_type="text/markdown")))
+        return out
+
+    def _labels(self, rr):
+        """The layer names, written in their colours just above each layer."""
+        up = _up_vector(self.up)
+        lift = 0.08 * (_diagonal(self.bounds) or 1.0)
+
+        def top(P):
+            fr = _finite_rows(P)
+            if not len(fr):
+                return np.zeros(3)
+            c = fr.mean(axis=0)
+            return c + up * (float(np.max(fr @ up) - c @ up) + lift)
+
+        before = rr.Points3D([top(self.S), top(self.Q)], labels=["source", "target"],
+                             colors=[SOURCE_COLOR, TARGET_COLOR], radii=rr.Radius.ui_points(4.0), show_labels=True)
+        al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
+        after = rr.Points3D([top(self.A)], labels=[al], colors=[ALIGNED_COLOR], radii=rr.Radius.ui_points(4.0),
+                            show_labels=True)
+        return [("scene/labels/before", "", before), ("scene/labels/after", "", after)]
+
+    def _scale(self, rr):
+        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
+        nb, vmax = _HIST_BINS, self.vmax
+        width, height = 3.0, 1.0
+        bw = width / (nb + 1)
+        m = self.mags
+        fin = np.isfinite(m)
+        if self.all_inliers is not None:
+            over, m = int((~self.all_inliers).sum()), m[self.all_inliers & fin]
+            over_color, over_label = OUTLIER_COLOR, "outliers"
+        else:
+            over, m = int((m[fin] > vmax).sum()), m[fin]
+            over_color, over_label = tuple(_RAMP[-1].astype(int)), "more"
+        if vmax > 0:
+            counts = np.histogram(m, bins=nb, range=(0.0, vmax))[0]
+        else:
+            counts = np.zeros(nb, dtype=np.int64)
+            counts[0] = len(m) - over
+        counts = np.r_[counts, over]
+        x = (np.arange(nb + 1) + 0.5) * bw
+        h = counts / max(1, counts.max()) * height
+        colors = np.vstack([_ramp((np.arange(nb) + 0.5) / nb), np.array([over_color], dtype=np.uint8)])
+        strips, strip_colors = [], []
+        for i in range(nb + 1):
+            strips.append([[x[i], 0.10], [x[i], 0.16]])              # the colour bar under the baseline
+            strip_colors.append(colors[i])
+            if counts[i]:
+                strips.append([[x[i], 0.0], [x[i], -max(h[i], 0.01)]])  # the bar (y points down in 2D)
+                strip_colors.append(colors[i])
+        bars = rr.LineStrips2D(strips, colors=np.array(strip_colors, dtype=np.uint8), radii=0.42 * bw)
+        ticks = np.linspace(0.0, 1.0, 3)
+        pos = [[v * nb * bw, 0.32] for v in ticks] + [[x[-1], 0.5]]
+        labels = ["%.3g" % (v * vmax) for v in ticks] + [over_label]
+        for i in np.flatnonzero(counts):
+            pos.append([x[i], -h[i] - 0.08])
+            labels.append(str(int(counts[i])))
+        text = rr.Points2D(pos, labels=labels, colors=(200, 200, 200), radii=0.01, show_labels=True)
+        return [("residuals/bars", "", bars), ("residuals/labels", "", text)]
+
+    def markdown(self) -> str:
+        T = self.transform
+        axis, angle = T.axis_angle
+        rows = []
+        if self.title:
+            rows.append(("pair", str(self.title)))
+        rows += [
+            ("source", f"blue {_rgb(SOURCE_COLOR)}, in its own pose (*before*)"),
+            ("target", f"orange {_rgb(TARGET_COLOR)}; dimmed under the aligned points in *after*"),
+            ("aligned", f"T(source), coloured by residual: teal 0 → yellow ≥ {_fmt(self.vmax)}"
+             + ("; outliers magenta" if self.inliers is not None else "")),
+        ]
+        m = self.mags
+        fin = m[np.isfinite(m)]
+        rmse = getattr(T, "rmse", None)
+        rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
+        before = getattr(T, "rmse_before", None)
+        rows.append(("rmse", (f"before {_fmt(before)} → " if before is not None else "")
+                     + (f"after **{_fmt(rmse)}**" if rmse is not None else "n/a")))
+        if fin.size:
+            rows.append(("residual max / median", f"{_fmt(fin.max())} / {_fmt(float(np.median(fin)))}"))
+        g = getattr(T, "degeneracy", None)
+        if g is not None:
+            ok = bool(getattr(T, "well_determined", True))
+            rows.append(("degeneracy g_H", f"{float(g):.4g} ({'well determined' if ok else '**ILL-DETERMINED**'})"))
+        if self.all_inliers is not None:
+            k = int(self.all_inliers.sum())
+            rob = self.robust or {}
+            rows.append(("inliers", f"{k} of {self.n}" + (f" ({rob['kernel']}, threshold {_fmt(rob['threshold'])})"
+                                                          if rob.get("kernel") else "")))
+        rows.append(("shift", ("none" if not self.shift.any() else
+                               f"{_vec(self.shift)}: the viewer's coordinates + shift = true coordinates")))
+        rows += [
+            ("rotation", f"{math.degrees(float(angle)):.9g}° about {_vec(axis)}"),
+            ("quaternion w x y z", _vec(T.quaternion)),
+            ("translation", _vec(self.t)),
+            ("scale", "%.12g" % self.s),
+        ]
+        rows.append(("colour scale", f"0 … {_fmt(self.vmax)} ({self.range_rule})"))
+        rows.append(("up axis", f"+{self.up}" if not self.up.startswith("-") else self.up))
+        logged = f"{self.k} of {self.n} per layer" + (" (evenly subsampled)" if self.subsampled else "")
+        if self.faces_dropped:
+            logged += "; meshes shown as points"
+        rows.append(("points logged", logged))
+        rows.append(("correspondences drawn", f"{len(self.line_idx)} of {self.n}"))
+        text = "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+        if self.summary:
+            text += "\n\n" + str(self.summary)
+        return text
+
+    def info(self) -> dict:
+        return {"shift": self.shift.copy(), "residual_range": self.vmax, "up": self.up, "points_logged": self.k,
+                "points": self.n, "subsampled": self.subsampled}
+
+
+def _eye(rrb, bounds, up: str, offset):
+    """A camera framing ``bounds`` from above the side, source on the left and target on the right."""
+    lo, hi = bounds
+    centre = (lo + hi) / 2.0
+    radius = max(float(np.linalg.norm(hi - lo)) / 2.0, 1e-9)
+    u = _up_vector(up)
+    d = np.asarray(offset, dtype=np.float64) - u * float(np.dot(offset, u))
+    if np.linalg.norm(d) <= 1e-6 * radius:           # no offset: look along the axis after up
+        d = np.roll(np.abs(u), 1)
+    h = np.cross(d / np.linalg.norm(d), u)
+    el = math.radians(25.0)
+    e = math.cos(el) * h + math.sin(el) * u
+    return rrb.EyeControls3D(position=centre + 2.0 * radius * e, look_target=centre, eye_up=u)
+
+
+def _blueprint(rec, *, bounds, up, offset, kinds, batch=False):
+    """Before | after (one camera), and the summary, the colour scale (and, for a batch, the metrics) below."""
+    import rerun.blueprint as rrb
+
+    rr = rec._rr
+    eye = _eye(rrb, bounds, up, offset) if bounds is not None else None
+    dim = []
+    if "mesh" in kinds.get("scene/target", ()):
+        dim.append(rr.Mesh3D.from_fields(albedo_factor=TARGET_DIM_COLOR))
+    if "points" in kinds.get("scene/target", ()):
+        dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(3.5)))
+    before = rrb.Spatial3DView(origin="scene", name="before: source (blue), target (orange)", eye_controls=eye,
+                               contents=["+ $origin/source", "+ $origin/target", "+ $origin/correspondences",
+                                         "+ $origin/axes/source", "+ $origin/labels/before"])
+    after = rrb.Spatial3DView(origin="scene", name="after: aligned (by residual) over the target (dimmed)",
+                              eye_controls=eye, overrides={"scene/target": dim} if dim else None,
+                              contents=["+ $origin/target", "+ $origin/aligned/**", "+ $origin/axes/aligned",
+                                        "+ $origin/labels/after"])
+    summary = rrb.TextDocumentView(origin="summary", name="summary")
+    scale = rrb.Spatial2DView(origin="residuals", name="residuals |T(source) − target| (data units)",
+                              visual_bounds=rrb.VisualBounds2D(x_range=[-0.25, 3.25], y_range=[-1.25, 0.6]))
+    bottom = [summary, scale]
+    if batch:
+        bottom.append(rrb.Vertical(
+            rrb.TimeSeriesView(origin="metrics", contents=["+ $origin/rmse", "+ $origin/max"], name="rmse, max"),
+            rrb.TimeSeriesView(origin="metrics", contents="+ $origin/degeneracy", name="degeneracy g_H"),
+            rrb.TimeSeriesView(origin="metrics", contents="+ $origin/inlier_fraction", name="inlier fraction")))
+    layout = rrb.Vertical(rrb.Horizontal(before, after),
+                          rrb.Horizontal(*bottom, column_shares=[3, 2, 2][:len(bottom)]), row_shares=[3, 2])
+    return rrb.Blueprint(layout, rrb.BlueprintPanel(state="expanded"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="expanded" if batch else "collapsed"))
+
+
+def log_alignment(rec, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
+                  inliers=None, max_lines=400, max_points=DEFAULT_MAX_POINTS, up="z", shift=None,
+                  residual_range=None, summary=None):
+    """Log a source/target pair and the transform aligning them, with the default layout (module docstring).
 
     ``source`` and ``target`` are ``(N, 3)`` and correspond by index. With ``source_faces`` /
     ``target_faces`` ``(M, 3)`` they are logged as meshes, else as point clouds. ``residuals``
     (``(N,)`` magnitudes or ``(N, 3)`` vectors) colour the aligned source; by default they are
-    ``transform.apply(source) - target``. At most ``max_lines`` correspondences are drawn, evenly
-    subsampled by index (deterministic). ``summary`` is markdown shown in a text view.
+    ``|T(source) − target|``. ``inliers`` ``(N,)`` bool (default: ``transform.inliers`` of a robust
+    :class:`~rotorreg.Registration`) splits the aligned points into inliers and outliers.
+
+    At most ``max_points`` points per layer and ``max_lines`` correspondences are logged, evenly
+    subsampled by index (deterministic; meshes become points when subsampled). ``up`` is one of
+    :data:`UP_AXES`. ``shift`` (default :func:`global_shift`) is subtracted from every coordinate
+    and logged as the ``scene`` transform. The residual colours run from 0 to ``residual_range``
+    (default: the robust inlier threshold, else :data:`RESIDUAL_RANGE_FRACTION` of the target's
+    bounding-box diagonal). ``summary`` is markdown appended to the summary table.
+    Returns ``{"shift", "residual_range", "up", "points_logged", "points", "subsampled"}`` (``None``
+    for a :class:`NullRecording`).
     """
     if not rec.enabled:
-        return
-    src = np.asarray(source, dtype=np.float64)
-    tgt = np.asarray(target, dtype=np.float64)
-    if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
-        raise InputError(f"expected `source` and `target` of the same shape (N, 3), got {src.shape} and {tgt.shape}")
-    if int(max_lines) < 0:
-        raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
-    _single_transform(transform)
-    with np.errstate(invalid="ignore", over="ignore"):  # non-finite input is logged as it is
-        aligned = transform.apply(src)
-        res = aligned - tgt if residuals is None else np.asarray(residuals, dtype=np.float64)
-    if res.shape[:1] != (len(src),):
-        raise InputError(f"expected `residuals` with one entry per point ({len(src)}), got shape {res.shape}")
-    colors = residual_colors(res)
+        return None
+    pair = _Pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                 residuals=residuals, inliers=inliers, max_lines=max_lines, max_points=max_points, up=up,
+                 shift=shift, residual_range=residual_range, summary=summary)
+    kinds = {}
+    for path, kind, archetype in pair.entities(rec):
+        rec._log(path, archetype)
+        kinds.setdefault(path, set()).add(kind)
+    offset = pair.c_al - pair.c_src
+    rec.send_blueprint(_blueprint(rec, bounds=pair.bounds, up=pair.up, offset=offset, kinds=kinds))
+    return pair.info()
 
-    rec.log_view_coordinates("world", "RIGHT_HAND_Z_UP")
-    if source_faces is not None:
-        rec.log_mesh("world/source", src, source_faces, colors=SOURCE_COLOR)
-        rec.log_mesh("world/aligned", aligned, source_faces, colors=colors)
-    else:
-        rec.log_points("world/source", src, colors=SOURCE_COLOR)
-        rec.log_points("world/aligned", aligned, colors=colors)
-    if target_faces is not None:
-        rec.log_mesh("world/target", tgt, target_faces, colors=TARGET_COLOR)
-    else:
-        rec.log_points("world/target", tgt, colors=TARGET_COLOR)
 
-    idx = _even_subsample(len(src), int(max_lines))
-    if len(idx):
-        rec.log_lines("world/correspondences", aligned[idx], tgt[idx], colors=LINE_COLOR)
-    rec.log_transform("world/transform", transform, axis_length=_axis_length(src, tgt))
-    if summary is not None:
-        rec.log_text("summary", summary)
-    rec.send_blueprint(spatial_origin="world", text_entity="summary" if summary is not None else None)
+# --------------------------------------------------------------------------------------------------
+# many pairs in one recording
+# --------------------------------------------------------------------------------------------------
+#: Largest number of points logged per layer and pair in a :class:`BatchRecording`.
+BATCH_MAX_POINTS = 50_000
+_METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (44, 160, 44)),
+            ("inlier_fraction", (214, 39, 40)))
+
+
+class BatchRecording:
+    """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
+
+    Each :meth:`log_pair` logs the same scene as :func:`log_alignment` at ``pair = step`` (layers a
+    pair lacks are cleared, so scrubbing never shows a stale layer) and the pair's metrics
+    (``metrics/rmse``, ``metrics/max``, ``metrics/degeneracy``, ``metrics/inlier_fraction``) as
+    time series, so bad pairs stand out in the plots. :meth:`log_failure` records a pair that
+    could not be aligned. :meth:`close` writes the layout (the views of :func:`log_alignment` plus
+    the metric plots; the camera frames every pair) and moves the file onto ``path``.
+
+    A pair keeps the previous pair's shift while its coordinates stay within 10× its extent of it
+    (see :func:`global_shift`). ``up`` is the default up axis; a pair may give its own.
+    """
+
+    enabled = True
+
+    def __init__(self, path, *, up="z", max_points=BATCH_MAX_POINTS, max_lines=500, timeline="pair"):
+        self.up = check_up(up)
+        if int(max_points) < 1:
+            raise InputError(f"expected `max_points` >= 1, got {max_points}")
+        if int(max_lines) < 0:
+            raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
+        self.max_points, self.max_lines, self.timeline = int(max_points), int(max_lines), str(timeline)
+        self._rec = Recording(path)
+        self.path = self._rec.path
+        self._rr = self._rec._rr
+        self._shift = None
+        self._kinds: dict = {}      # entity path -> kinds logged at some step
+        self._last: dict = {}       # entity path -> kind logged at the previous step
+        self._lo = self._hi = None
+        self._offset = np.zeros(3)
+        self.pairs = 0
+        rr = self._rr
+        for name, color in _METRICS:
+            self._rec._log(f"metrics/{name}", rr.SeriesLines(colors=color, names=name),
+                           rr.SeriesPoints(colors=color, names=name, marker_sizes=3.0))
+
+    @property
+    def closed(self) -> bool:
+        return self._rec.closed
+
+    def _step(self, step, entries) -> None:
+        """Log ``[(path, kind, archetype)]`` at ``step``, clearing what the previous step had and this one lacks."""
+        rec, rr = self._rec, self._rr
+        rec.set_time(self.timeline, int(step))
+        now = {}
+        for path, kind, _ in entries:
+            if kind or path not in now:
+                now[path] = kind
+        for path, kind in self._last.items():
+            if path not in now:
+                rec._log(path, rr.Clear(recursive=False))
+            elif kind and now[path] != kind:   # a mesh that is now points, or the other way round
+                rec._log(path, (rr.Mesh3D if kind == "mesh" else rr.Points3D).cleared())
+        for path, kind, archetype in entries:
+            rec._log(path, archetype)
+            self._kinds.setdefault(path, set()).add(kind)
+        self._last = now
+        self.pairs += 1
+
+    def log_pair(self, step, pair_id, source, target, transform, *, source_faces=None, target_faces=None,
+                 residuals=None, inliers=None, up=None, summary=None) -> dict:
+        """Log one aligned pair at ``pair = step`` (an int); ``pair_id`` names it in the summary.
+
+        The other arguments are as for :func:`log_alignment`. Returns the same dict.
+        """
+        pair = _Pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                     residuals=residuals, inliers=inliers, max_lines=self.max_lines, max_points=self.max_points,
+                     up=self.up if up is None else up, previous_shift=self._shift, summary=summary,
+                     title=f"{pair_id} (step {int(step)})")
+        self._shift = pair.shift
+        entries = pair.entities(self._rec)
+        rr = self._rr
+        m = pair.mags[np.isfinite(pair.mags)]
+        rmse = getattr(transform, "rmse", None)
+        rmse = float(np.sqrt(np.mean(m * m))) if rmse is None and m.size else rmse
+        metrics = {"rmse": rmse, "max": float(m.max()) if m.size else None,
+                   "degeneracy": getattr(transform, "degeneracy", None),
+                   "inlier_fraction": None if pair.all_inliers is None else float(pair.all_inliers.mean())}
+        entries += [(f"metrics/{k}", "", rr.Scalars(float(v))) for k, v in metrics.items() if v is not None]
+        self._step(step, entries)
+        if pair.bounds is not None:
+            lo, hi = pair.bounds
+            self._lo = lo if self._lo is None else np.minimum(self._lo, lo)
+            self._hi = hi if self._hi is None else np.maximum(self._hi, hi)
+            d = pair.c_al - pair.c_src
+            if np.all(np.isfinite(d)):
+                self._offset = self._offset + d
+        return pair.info()
+
+    def log_failure(self, step, pair_id, message) -> None:
+        """Record a pair that failed at ``pair = step``: its message in the summary, its layers cleared."""
+        text = f"| | |\n|---|---|\n| pair | {pair_id} (step {int(step)}) |\n| **failed** | {message} |"
+        self._step(step, [("summary", "", self._rr.TextDocument(text, media_type="text/markdown"))])
+
+    def close(self) -> None:
+        """Write the layout, finish the file and move it onto ``path``. Idempotent."""
+        if self._rec.closed:
+            return
+        bounds = None if self._lo is None else (self._lo, self._hi)
+        self._rec.send_blueprint(_blueprint(self._rec, bounds=bounds, up=self.up, offset=self._offset,
+                                            kinds=self._kinds, batch=True))
+        self._rec.close()
+
+    def discard(self) -> None:
+        self._rec.discard()
+
+    def __enter__(self) -> "BatchRecording":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
+        return False
+
+    def __repr__(self) -> str:
+        return f"BatchRecording({str(self.path)!r}, {self.pairs} pairs{', closed' if self.closed else ''})"
