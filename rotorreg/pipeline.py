@@ -163,7 +163,8 @@ def format_summary(report: AlignReport) -> str:
 
 def align_files(source, target, *, output=None, matrix_out=None, aligned=None, rerun=None, inliers_out=None,
                 correspondences=None, weights=None, scale=False, method="rotor", invert=False,
-                drop_invalid=False, allow_degenerate=False, robust=None, inlier_threshold=None) -> AlignReport:
+                drop_invalid=False, allow_degenerate=False, robust=None, inlier_threshold=None,
+                rerun_up=None, rerun_max_points=None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
@@ -216,11 +217,12 @@ def align_files(source, target, *, output=None, matrix_out=None, aligned=None, r
 
     report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
-                  rerun=rerun, inliers_out=inliers_out)
+                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
     return report
 
 
-def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None) -> None:
+def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None,
+                  rerun_up=None, rerun_max_points=None) -> None:
     """Write all outputs or none: each to a temporary file first, renamed only when all succeeded."""
     import json
 
@@ -246,16 +248,18 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                 for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
-            from .recording import log_alignment, open_recording
+            from .recording import DEFAULT_MAX_POINTS, default_up, log_alignment, open_recording
 
             tmp = stack.enter_context(atomic_output(rerun))
             faces_ok = info["identity"]
-            summary = format_summary(report)
+            notes = [f"{report.data['method']} method: `{src.path}` ({src.format}) → `{tgt.path}` ({tgt.format})"]
             with open_recording(str(tmp)) as rec:
                 log_alignment(rec, P, Q, res, residuals=None,
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
-                              summary="```\n" + summary + "\n```")
+                              up=rerun_up or default_up(tgt.format, src.format),
+                              max_points=rerun_max_points or DEFAULT_MAX_POINTS,
+                              summary="\n".join(f"- {n}" for n in notes + report.warnings))
     report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
 
 

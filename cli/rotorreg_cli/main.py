@@ -14,6 +14,7 @@ import click
 # Kept in step with rotorreg.METHODS (a test checks); spelled out so --help needs no numpy.
 METHODS = ("rotor", "paper", "svd", "horn")
 ROBUST_KERNELS = ("huber", "cauchy", "tls")
+UP_AXES = ("x", "y", "z", "-x", "-y", "-z")  # rotorreg.recording.UP_AXES
 
 EXIT_CODES = """\b
 Exit codes:
@@ -57,6 +58,10 @@ def cli(debug):
               help="Write the source geometry mapped into the target frame (format by extension).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
               help="Log source, target, aligned source and correspondences to a Rerun .rrd file.")
+@click.option("--up", "rerun_up", type=click.Choice(UP_AXES),
+              help="With --rerun: the up axis [default: by format: y for glTF, PLY, OBJ, OFF; z otherwise].")
+@click.option("--rerun-max-points", type=click.IntRange(min=1), default=1_000_000, show_default=True,
+              help="With --rerun: log at most this many points per layer (evenly subsampled).")
 @click.option("-c", "--correspondences", type=click.Path(dir_okay=False),
               help="Pairs 'source_index target_index [weight]' (0-based; text or .npy). "
                    "Default: pair by index.")
@@ -74,8 +79,8 @@ def cli(debug):
               help="Residual above which a pair is an outlier, in the data's units (default: estimated).")
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
-def align(source, target, output, as_json, matrix_out, aligned, rerun_path, correspondences, weights,
-          scale, method, invert, drop_invalid, allow_degenerate, robust, inlier_threshold, inliers_out):
+def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points, correspondences,
+          weights, scale, method, invert, drop_invalid, allow_degenerate, robust, inlier_threshold, inliers_out):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -100,6 +105,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         robust=robust,
         inlier_threshold=inlier_threshold,
         inliers_out=inliers_out,
+        rerun_up=rerun_up,
+        rerun_max_points=rerun_max_points,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)

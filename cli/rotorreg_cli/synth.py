@@ -57,6 +57,7 @@ def demo_command(outdir) -> str:
         matrix_out=str(out / "matrix.txt"),
         aligned=str(out / "aligned.ply"),
         rerun=str(out / "alignment.rrd"),
+        rerun_up="z",  # rotorreg_synth's shapes are Z up
     )
     truth = pair.transform
     est = report.result
