@@ -198,11 +198,19 @@ def _magnitudes(residuals) -> np.ndarray:
 
 
 def _ramp(u: np.ndarray) -> np.ndarray:
-    """``u`` in [0, 1] → uint8 sRGB of the residual scale."""
-    x = np.clip(u, 0.0, 1.0) * (len(_RAMP) - 1)
+    """``u`` in [0, 1] → uint8 sRGB of the residual scale (a 1024-entry lookup table: one pass)."""
+    i = (np.clip(u, 0.0, 1.0) * (len(_LUT) - 1) + 0.5).astype(np.intp)
+    return _LUT[i]
+
+
+def _make_lut(n: int = 1024) -> np.ndarray:
+    x = np.linspace(0.0, 1.0, n) * (len(_RAMP) - 1)
     i = np.minimum(x.astype(np.intp), len(_RAMP) - 2)
     w = (x - i)[:, None]
     return np.round(_RAMP[i] * (1.0 - w) + _RAMP[i + 1] * w).astype(np.uint8)
+
+
+_LUT = _make_lut()
 
 
 def residual_colors(residuals, *, vmax=None) -> np.ndarray:
@@ -253,15 +261,39 @@ def _up_vector(up: str) -> np.ndarray:
     return v
 
 
-def _finite_rows(*clouds: np.ndarray) -> np.ndarray:
-    pts = np.concatenate([c for c in clouds if len(c)], axis=0) if any(len(c) for c in clouds) else np.zeros((0, 3))
-    return pts if np.isfinite(pts).all() else pts[np.all(np.isfinite(pts), axis=1)]
+def _cloud_bounds(P: np.ndarray):
+    """``(lo, hi)`` of the finite rows of one ``(N, 3)`` cloud, or ``None``."""
+    if not len(P):
+        return None
+    lo = np.array([P[:, k].min() for k in range(3)])  # per column: ~5x faster than min(axis=0) on (N, 3)
+    hi = np.array([P[:, k].max() for k in range(3)])
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):   # NaN propagates: filter only then
+        P = P[np.all(np.isfinite(P), axis=1)]
+        if not len(P):
+            return None
+        lo, hi = P.min(axis=0), P.max(axis=0)
+    return lo, hi
+
+
+def _merge(*bounds):
+    """The union of ``(lo, hi)`` boxes (``None`` entries ignored), or ``None``."""
+    bs = [b for b in bounds if b is not None]
+    if not bs:
+        return None
+    return np.min([b[0] for b in bs], axis=0), np.max([b[1] for b in bs], axis=0)
 
 
 def _bounds(*clouds: np.ndarray):
-    """``(lo, hi)`` of the finite points, or ``None``."""
-    pts = _finite_rows(*clouds)
-    return (pts.min(axis=0), pts.max(axis=0)) if len(pts) else None
+    """``(lo, hi)`` of the finite points of all clouds, or ``None``."""
+    return _merge(*map(_cloud_bounds, clouds))
+
+
+def _centroid(P: np.ndarray) -> np.ndarray:
+    c = P.mean(axis=0) if len(P) else np.zeros(3)
+    if not np.isfinite(c).all():
+        P = P[np.all(np.isfinite(P), axis=1)]
+        c = P.mean(axis=0) if len(P) else np.zeros(3)
+    return c
 
 
 def _needs_shift(bounds, shift) -> bool:
@@ -277,8 +309,11 @@ def global_shift(*clouds, previous=None) -> np.ndarray:
     the origin (of ``previous``); otherwise the bounding-box centre rounded to a multiple of
     ``10**floor(log10(diagonal))``, a round number such as ``(352000, 5648300, 100)``.
     """
+    return _shift_for(_bounds(*(np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in clouds)), previous)
+
+
+def _shift_for(b, previous=None) -> np.ndarray:
     prev = np.zeros(3) if previous is None else np.asarray(previous, dtype=np.float64)
-    b = _bounds(*(np.asarray(c, dtype=np.float64).reshape(-1, 3) for c in clouds))
     if b is None or not _needs_shift(b, prev):
         return prev.copy()
     lo, hi = b
@@ -599,21 +634,21 @@ class _Pair:
         self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
 
         # the shift, and everything in the shifted frame
-        bounds_st = _bounds(S, Q)
+        sb, tb = _cloud_bounds(S), _cloud_bounds(Q)
+        bounds_st = _merge(sb, tb)
         if shift is not None:
             self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
         else:
-            self.shift = global_shift(S, Q, previous=previous_shift)
+            self.shift = _shift_for(bounds_st, previous_shift)
         with np.errstate(invalid="ignore", over="ignore"):
-            A = S @ (s * R).T + t
+            A = np.einsum("ij,kj->ik", S, s * R) + t
         sh = self.shift
-        self.S = np.ascontiguousarray(S - sh, dtype=np.float32)
-        self.Q = np.ascontiguousarray(Q - sh, dtype=np.float32)
-        self.A = np.ascontiguousarray(A - sh, dtype=np.float32)
+        self.S, self.Q, self.A = (np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
+                                  for X in (S, Q, A))
         self.bounds = None if bounds_st is None else (bounds_st[0] - sh, bounds_st[1] - sh)
+        self._abounds = None if (ab := _cloud_bounds(A)) is None else (ab[0] - sh, ab[1] - sh)
 
         # residual scale
-        tb = _bounds(Q)
         size = _diagonal(tb) or _diagonal(bounds_st)
         if residual_range is not None:
             self.vmax, self.range_rule = float(residual_range), "given"
@@ -632,10 +667,11 @@ class _Pair:
         li = _even_subsample(self.k, int(max_lines))
         self.line_idx = li
         # axes of the source frame at its centroid, and mapped by T
-        fs = _finite_rows(S)
-        c = fs.mean(axis=0) if len(fs) else np.zeros(3)
-        self.axis_length = 0.2 * (_diagonal(_bounds(S)) or 1.0)
+        c = _centroid(S)
+        self.axis_length = 0.2 * (_diagonal(sb) or 1.0)
+        self._sb, self._tb = (None if b is None else (b[0] - sh, b[1] - sh) for b in (sb, tb))
         self.c_src = c - sh
+        self.offset = _centroid(Q) - c   # source → target, in *before*
         with np.errstate(invalid="ignore", over="ignore"):
             self.c_al = s * (R @ c) + t - sh
         self.R, self.t, self.s = R, t, s
@@ -691,17 +727,14 @@ class _Pair:
         up = _up_vector(self.up)
         lift = 0.08 * (_diagonal(self.bounds) or 1.0)
 
-        def top(P):
-            fr = _finite_rows(P)
-            if not len(fr):
-                return np.zeros(3)
-            c = fr.mean(axis=0)
-            return c + up * (float(np.max(fr @ up) - c @ up) + lift)
+        def top(b):  # above the middle of a layer's bounding box
+            return np.zeros(3) if b is None else (b[0] + b[1]) / 2 + up * (float(np.dot(b[1] - b[0], np.abs(up))) / 2
+                                                                         + lift)
 
-        before = rr.Points3D([top(self.S), top(self.Q)], labels=["source", "target"],
+        before = rr.Points3D([top(self._sb), top(self._tb)], labels=["source", "target"],
                              colors=[SOURCE_COLOR, TARGET_COLOR], radii=rr.Radius.ui_points(4.0), show_labels=True)
         al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
-        after = rr.Points3D([top(self.A)], labels=[al], colors=[ALIGNED_COLOR], radii=rr.Radius.ui_points(4.0),
+        after = rr.Points3D([top(self._abounds)], labels=[al], colors=[ALIGNED_COLOR], radii=rr.Radius.ui_points(4.0),
                             show_labels=True)
         return [("scene/labels/before", "", before), ("scene/labels/after", "", after)]
 
@@ -876,8 +909,7 @@ def log_alignment(rec, source, target, transform, *, source_faces=None, target_f
     for path, kind, archetype in pair.entities(rec):
         rec._log(path, archetype)
         kinds.setdefault(path, set()).add(kind)
-    offset = pair.c_al - pair.c_src
-    rec.send_blueprint(_blueprint(rec, bounds=pair.bounds, up=pair.up, offset=offset, kinds=kinds))
+    rec.send_blueprint(_blueprint(rec, bounds=pair.bounds, up=pair.up, offset=pair.offset, kinds=kinds))
     return pair.info()
 
 
@@ -975,9 +1007,8 @@ class BatchRecording:
             lo, hi = pair.bounds
             self._lo = lo if self._lo is None else np.minimum(self._lo, lo)
             self._hi = hi if self._hi is None else np.maximum(self._hi, hi)
-            d = pair.c_al - pair.c_src
-            if np.all(np.isfinite(d)):
-                self._offset = self._offset + d
+            if np.all(np.isfinite(pair.offset)):
+                self._offset = self._offset + pair.offset
         return pair.info()
 
     def log_failure(self, step, pair_id, message) -> None:
