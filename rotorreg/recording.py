@@ -561,6 +561,11 @@ def open_recording(path) -> Recording | NullRecording:
 # --------------------------------------------------------------------------------------------------
 _HIST_BINS = 16
 _CHUNK = 1 << 20
+_SCALE_COLORS = _ramp((np.arange(_HIST_BINS) + 0.5) / _HIST_BINS)
+
+
+def _ui_radius(points: float) -> list:
+    return [-float(points)]  # rerun: a negative radius is in UI points (constant on screen)
 
 
 def _fmt(v: float) -> str:
@@ -680,49 +685,62 @@ class _Pair:
         self.summary, self.title = summary, title
 
     # --- logging ---------------------------------------------------------------------------
-    def entities(self, rec):
-        """``[(entity_path, kind, archetype), ...]`` for the scene (kind: "points", "mesh" or "")."""
-        rr = rec._rr
-        out = [("scene", "", rr.ViewCoordinates(xyz=getattr(rr.ViewCoordinates, _UP_VIEW[self.up]))),
-               ("scene", "", rr.Transform3D(translation=self.shift))]
-        radius = rr.Radius.ui_points(2.0)
+    def fields(self) -> list:
+        """``[(entity_path, archetype name, {field: array})]`` of the scene (``scene`` itself excepted).
+
+        Every value has one entry per instance (a single entry is a splat), so that a batch can
+        concatenate many pairs into columns.
+        """
+        ui = _ui_radius
+        out = []
         for path, P, faces, color in (("scene/source", self.S, self.faces[0], SOURCE_COLOR),
                                       ("scene/target", self.Q, self.faces[1], TARGET_COLOR)):
             if faces is not None:
-                out.append((path, "mesh", rr.Mesh3D(vertex_positions=P, triangle_indices=faces,
-                                                    vertex_normals=_vertex_normals(P, faces), albedo_factor=color)))
+                out.append((path, "Mesh3D", {"vertex_positions": P, "triangle_indices": faces,
+                                             "vertex_normals": _vertex_normals(P, faces), "albedo_factor": [color]}))
             else:
-                out.append((path, "points", rr.Points3D(P, colors=color, radii=radius)))
+                out.append((path, "Points3D", {"positions": P, "colors": [color], "radii": ui(2.0)}))
         if self.inliers is None:
-            out.append(("scene/aligned", "points", rr.Points3D(self.A, colors=self.colors, radii=radius)))
+            out.append(("scene/aligned", "Points3D", {"positions": self.A, "colors": self.colors, "radii": ui(2.0)}))
         else:
             ok = self.inliers
-            out.append(("scene/aligned/inliers", "points", rr.Points3D(self.A[ok], colors=self.colors[ok],
-                                                                       radii=radius)))
-            out.append(("scene/aligned/outliers", "points", rr.Points3D(self.A[~ok], colors=OUTLIER_COLOR,
-                                                                        radii=rr.Radius.ui_points(3.0))))
+            out.append(("scene/aligned/inliers", "Points3D", {"positions": self.A[ok], "colors": self.colors[ok],
+                                                              "radii": ui(2.0)}))
+            out.append(("scene/aligned/outliers", "Points3D", {"positions": self.A[~ok], "colors": [OUTLIER_COLOR],
+                                                               "radii": ui(3.0)}))
         li = self.line_idx
         if len(li):
             lines = np.stack([self.S[li], self.Q[li]], axis=1)
             if self.inliers is None:
-                colors = LINE_COLOR
+                colors = [LINE_COLOR]
             else:
                 colors = np.where(self.inliers[li][:, None], np.array(LINE_COLOR), np.array(OUTLIER_COLOR))
                 colors = colors.astype(np.uint8)
-            out.append(("scene/correspondences", "", rr.LineStrips3D(lines, colors=colors,
-                                                                      radii=rr.Radius.ui_points(0.5))))
+            out.append(("scene/correspondences", "LineStrips3D", {"strips": lines, "colors": colors,
+                                                                  "radii": ui(0.5)}))
         L = self.axis_length
         M = self.s * self.R * L
-        out.append(("scene/axes/source", "", rr.Arrows3D(origins=np.tile(self.c_src, (3, 1)), vectors=np.eye(3) * L,
-                                                         colors=_AXIS_COLORS, labels=["x", "y", "z"])))
-        out.append(("scene/axes/aligned", "", rr.Arrows3D(origins=np.tile(self.c_al, (3, 1)), vectors=M.T,
-                                                          colors=_AXIS_COLORS, labels=["T x", "T y", "T z"])))
-        out += self._labels(rr)
-        out += self._scale(rr)
-        out.append(("summary", "", rr.TextDocument(self.markdown(), media_type="text/markdown")))
+        out.append(("scene/axes/source", "Arrows3D", {"origins": np.tile(self.c_src, (3, 1)), "vectors": np.eye(3) * L,
+                                                      "colors": _AXIS_COLORS, "labels": ["x", "y", "z"]}))
+        out.append(("scene/axes/aligned", "Arrows3D", {"origins": np.tile(self.c_al, (3, 1)), "vectors": M.T,
+                                                       "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
+        out += self._labels()
+        out += self._scale()
+        out.append(("summary", "TextDocument", {"text": [self.markdown()], "media_type": ["text/markdown"]}))
         return out
 
-    def _labels(self, rr):
+    def log(self, rec) -> dict:
+        """Log the whole scene (statically, or at the recording's time); returns ``{path: {archetype names}}``."""
+        rr = rec._rr
+        rec._log("scene", rr.ViewCoordinates(xyz=getattr(rr.ViewCoordinates, _UP_VIEW[self.up])),
+                 rr.Transform3D(translation=self.shift))
+        kinds: dict = {}
+        for path, arch, fields in self.fields():
+            rec._log(path, getattr(rr, arch)(**fields))
+            kinds.setdefault(path, set()).add(arch)
+        return kinds
+
+    def _labels(self):
         """The layer names, written in their colours just above each layer."""
         up = _up_vector(self.up)
         lift = 0.08 * (_diagonal(self.bounds) or 1.0)
@@ -731,14 +749,15 @@ class _Pair:
             return np.zeros(3) if b is None else (b[0] + b[1]) / 2 + up * (float(np.dot(b[1] - b[0], np.abs(up))) / 2
                                                                          + lift)
 
-        before = rr.Points3D([top(self._sb), top(self._tb)], labels=["source", "target"],
-                             colors=[SOURCE_COLOR, TARGET_COLOR], radii=rr.Radius.ui_points(4.0), show_labels=True)
         al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
-        after = rr.Points3D([top(self._abounds)], labels=[al], colors=[ALIGNED_COLOR], radii=rr.Radius.ui_points(4.0),
-                            show_labels=True)
-        return [("scene/labels/before", "", before), ("scene/labels/after", "", after)]
+        pt = {"radii": _ui_radius(4.0), "show_labels": [True]}
+        return [("scene/labels/before", "Points3D", {"positions": np.array([top(self._sb), top(self._tb)]),
+                                                     "labels": ["source", "target"],
+                                                     "colors": [SOURCE_COLOR, TARGET_COLOR], **pt}),
+                ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
+                                                    "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self, rr):
+    def _scale(self):
         """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
         nb, vmax = _HIST_BINS, self.vmax
         width, height = 3.0, 1.0
@@ -751,31 +770,32 @@ class _Pair:
         else:
             over, m = int((m[fin] > vmax).sum()), m[fin]
             over_color, over_label = tuple(_RAMP[-1].astype(int)), "more"
-        if vmax > 0:
-            counts = np.histogram(m, bins=nb, range=(0.0, vmax))[0]
+        if vmax > 0:  # bincount: several times faster than np.histogram on small pairs
+            b = (m[m <= vmax] * (nb / vmax)).astype(np.intp)
+            counts = np.bincount(np.minimum(b, nb - 1), minlength=nb)
         else:
             counts = np.zeros(nb, dtype=np.int64)
             counts[0] = len(m) - over
-        counts = np.r_[counts, over]
+        counts = np.append(counts, over)
         x = (np.arange(nb + 1) + 0.5) * bw
         h = counts / max(1, counts.max()) * height
-        colors = np.vstack([_ramp((np.arange(nb) + 0.5) / nb), np.array([over_color], dtype=np.uint8)])
-        strips, strip_colors = [], []
-        for i in range(nb + 1):
-            strips.append([[x[i], 0.10], [x[i], 0.16]])              # the colour bar under the baseline
-            strip_colors.append(colors[i])
-            if counts[i]:
-                strips.append([[x[i], 0.0], [x[i], -max(h[i], 0.01)]])  # the bar (y points down in 2D)
-                strip_colors.append(colors[i])
-        bars = rr.LineStrips2D(strips, colors=np.array(strip_colors, dtype=np.uint8), radii=0.42 * bw)
-        ticks = np.linspace(0.0, 1.0, 3)
-        pos = [[v * nb * bw, 0.32] for v in ticks] + [[x[-1], 0.5]]
-        labels = ["%.3g" % (v * vmax) for v in ticks] + [over_label]
-        for i in np.flatnonzero(counts):
-            pos.append([x[i], -h[i] - 0.08])
-            labels.append(str(int(counts[i])))
-        text = rr.Points2D(pos, labels=labels, colors=(200, 200, 200), radii=0.01, show_labels=True)
-        return [("residuals/bars", "", bars), ("residuals/labels", "", text)]
+        colors = np.vstack([_SCALE_COLORS, np.array([over_color], dtype=np.uint8)])
+        nz = np.flatnonzero(counts)
+        # the colour bar under the baseline, then the bars (y points down in 2D views)
+        bar = np.empty((nb + 1 + len(nz), 2, 2))
+        bar[:nb + 1, :, 0] = x[:, None]
+        bar[:nb + 1, 0, 1], bar[:nb + 1, 1, 1] = 0.10, 0.16
+        bar[nb + 1:, :, 0] = x[nz, None]
+        bar[nb + 1:, 0, 1], bar[nb + 1:, 1, 1] = 0.0, -np.maximum(h[nz], 0.01)
+        pos = np.empty((4 + len(nz), 2))
+        pos[:3, 0], pos[:3, 1] = (0.0, 0.5 * nb * bw, nb * bw), 0.32
+        pos[3] = x[-1], 0.5
+        pos[4:, 0], pos[4:, 1] = x[nz], -h[nz] - 0.08
+        labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(c) for c in counts[nz].tolist()]
+        return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.vstack([colors, colors[nz]]),
+                                                    "radii": [0.42 * bw]}),
+                ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
+                                                  "radii": [0.01], "show_labels": [True]})]
 
     def markdown(self) -> str:
         T = self.transform
@@ -854,9 +874,9 @@ def _blueprint(rec, *, bounds, up, offset, kinds, batch=False):
     rr = rec._rr
     eye = _eye(rrb, bounds, up, offset) if bounds is not None else None
     dim = []
-    if "mesh" in kinds.get("scene/target", ()):
+    if "Mesh3D" in kinds.get("scene/target", ()):
         dim.append(rr.Mesh3D.from_fields(albedo_factor=TARGET_DIM_COLOR))
-    if "points" in kinds.get("scene/target", ()):
+    if "Points3D" in kinds.get("scene/target", ()):
         dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(3.5)))
     before = rrb.Spatial3DView(origin="scene", name="before: source (blue), target (orange)", eye_controls=eye,
                                contents=["+ $origin/source", "+ $origin/target", "+ $origin/correspondences",
@@ -877,7 +897,7 @@ def _blueprint(rec, *, bounds, up, offset, kinds, batch=False):
     layout = rrb.Vertical(rrb.Horizontal(before, after),
                           rrb.Horizontal(*bottom, column_shares=[3, 2, 2][:len(bottom)]), row_shares=[3, 2])
     return rrb.Blueprint(layout, rrb.BlueprintPanel(state="expanded"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="expanded" if batch else "collapsed"))
+                         rrb.TimePanel(state="collapsed"))
 
 
 def log_alignment(rec, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
@@ -905,10 +925,7 @@ def log_alignment(rec, source, target, transform, *, source_faces=None, target_f
     pair = _Pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
                  residuals=residuals, inliers=inliers, max_lines=max_lines, max_points=max_points, up=up,
                  shift=shift, residual_range=residual_range, summary=summary)
-    kinds = {}
-    for path, kind, archetype in pair.entities(rec):
-        rec._log(path, archetype)
-        kinds.setdefault(path, set()).add(kind)
+    kinds = pair.log(rec)
     rec.send_blueprint(_blueprint(rec, bounds=pair.bounds, up=pair.up, offset=pair.offset, kinds=kinds))
     return pair.info()
 
@@ -925,32 +942,39 @@ _METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (4
 class BatchRecording:
     """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
 
-    Each :meth:`log_pair` logs the same scene as :func:`log_alignment` at ``pair = step`` (layers a
-    pair lacks are cleared, so scrubbing never shows a stale layer) and the pair's metrics
-    (``metrics/rmse``, ``metrics/max``, ``metrics/degeneracy``, ``metrics/inlier_fraction``) as
-    time series, so bad pairs stand out in the plots. :meth:`log_failure` records a pair that
+    Each :meth:`log_pair` logs the same scene as :func:`log_alignment` at ``pair = step`` (a layer
+    a pair lacks is empty at that step, so scrubbing never shows a stale layer) and the pair's
+    metrics (``metrics/rmse``, ``metrics/max``, ``metrics/degeneracy``, ``metrics/inlier_fraction``)
+    as time series, so bad pairs stand out in the plots. :meth:`log_failure` records a pair that
     could not be aligned. :meth:`close` writes the layout (the views of :func:`log_alignment` plus
     the metric plots; the camera frames every pair) and moves the file onto ``path``.
 
-    A pair keeps the previous pair's shift while its coordinates stay within 10× its extent of it
-    (see :func:`global_shift`). ``up`` is the default up axis; a pair may give its own.
+    Pairs are buffered and written as columns (``send_columns``) every ~``flush_bytes`` of data
+    and at :meth:`close`: a pair costs a fraction of a millisecond, not a dozen log calls. Steps
+    should increase. A pair keeps the previous pair's shift while its coordinates stay within 10×
+    its extent of it (see :func:`global_shift`). ``up`` is the default up axis; a pair may give its own.
     """
 
     enabled = True
 
-    def __init__(self, path, *, up="z", max_points=BATCH_MAX_POINTS, max_lines=500, timeline="pair"):
+    def __init__(self, path, *, up="z", max_points=BATCH_MAX_POINTS, max_lines=100, timeline="pair",
+                 flush_bytes=64 << 20):
         self.up = check_up(up)
         if int(max_points) < 1:
             raise InputError(f"expected `max_points` >= 1, got {max_points}")
         if int(max_lines) < 0:
             raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
         self.max_points, self.max_lines, self.timeline = int(max_points), int(max_lines), str(timeline)
+        self._flush_bytes = int(flush_bytes)
         self._rec = Recording(path)
         self.path = self._rec.path
         self._rr = self._rec._rr
         self._shift = None
-        self._kinds: dict = {}      # entity path -> kinds logged at some step
-        self._last: dict = {}       # entity path -> kind logged at the previous step
+        self._scene = None          # the (up, shift) last logged at `scene`
+        self._known: dict = {}      # (path, archetype) -> field names ever logged
+        self._buf: dict = {}        # (path, archetype) -> {field: [(row, value)]}
+        self._steps: list = []
+        self._bytes = 0
         self._lo = self._hi = None
         self._offset = np.zeros(3)
         self.pairs = 0
@@ -963,24 +987,46 @@ class BatchRecording:
     def closed(self) -> bool:
         return self._rec.closed
 
-    def _step(self, step, entries) -> None:
-        """Log ``[(path, kind, archetype)]`` at ``step``, clearing what the previous step had and this one lacks."""
-        rec, rr = self._rec, self._rr
-        rec.set_time(self.timeline, int(step))
-        now = {}
-        for path, kind, _ in entries:
-            if kind or path not in now:
-                now[path] = kind
-        for path, kind in self._last.items():
-            if path not in now:
-                rec._log(path, rr.Clear(recursive=False))
-            elif kind and now[path] != kind:   # a mesh that is now points, or the other way round
-                rec._log(path, (rr.Mesh3D if kind == "mesh" else rr.Points3D).cleared())
-        for path, kind, archetype in entries:
-            rec._log(path, archetype)
-            self._kinds.setdefault(path, set()).add(kind)
-        self._last = now
+    def _add(self, step, entries) -> None:
+        """Buffer ``[(path, archetype, {field: value})]`` as the row of ``step``."""
+        if self._rec.closed:
+            raise ValueError(f"recording {self.path} is already closed")
+        row = len(self._steps)
+        self._steps.append(int(step))
+        for path, arch, fields in entries:
+            buf = self._buf.setdefault((path, arch), {})
+            names = self._known.setdefault((path, arch), set())
+            for name, value in fields.items():
+                buf.setdefault(name, []).append((row, value))
+                names.add(name)
+                self._bytes += getattr(value, "nbytes", 64)
         self.pairs += 1
+        if self._bytes > self._flush_bytes:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write the buffered rows: one ``send_columns`` per entity and archetype (empty where a row lacks it)."""
+        if not self._steps:
+            return
+        rr = self._rr
+        steps = self._steps
+        index = [rr.TimeColumn(self.timeline, sequence=steps)]
+        for (path, arch), names in self._known.items():
+            buf = self._buf.get((path, arch), {})
+            columns = []
+            for name in sorted(names):
+                rows = buf.get(name, [])
+                lengths = np.zeros(len(steps), dtype=np.int64)
+                for r, v in rows:
+                    lengths[r] = len(v)
+                values = [v for _, v in rows if len(v)]
+                if values and isinstance(values[0], np.ndarray):
+                    data = np.concatenate([np.asarray(v) for v in values])
+                else:
+                    data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
+                columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
+            rr.send_columns(path, indexes=index, columns=columns, recording=self._rec._stream, strict=True)
+        self._buf, self._steps, self._bytes = {}, [], 0
 
     def log_pair(self, step, pair_id, source, target, transform, *, source_faces=None, target_faces=None,
                  residuals=None, inliers=None, up=None, summary=None) -> dict:
@@ -993,16 +1039,22 @@ class BatchRecording:
                      up=self.up if up is None else up, previous_shift=self._shift, summary=summary,
                      title=f"{pair_id} (step {int(step)})")
         self._shift = pair.shift
-        entries = pair.entities(self._rec)
-        rr = self._rr
+        if self._scene is None or self._scene[0] != pair.up or not np.array_equal(self._scene[1], pair.shift):
+            self._flush()  # the scene transform changes from this step on
+            rr = self._rr
+            self._rec.set_time(self.timeline, int(step))
+            self._rec._log("scene", rr.ViewCoordinates(xyz=getattr(rr.ViewCoordinates, _UP_VIEW[pair.up])),
+                           rr.Transform3D(translation=pair.shift))
+            self._scene = (pair.up, pair.shift)
+        entries = pair.fields()
         m = pair.mags[np.isfinite(pair.mags)]
         rmse = getattr(transform, "rmse", None)
         rmse = float(np.sqrt(np.mean(m * m))) if rmse is None and m.size else rmse
         metrics = {"rmse": rmse, "max": float(m.max()) if m.size else None,
                    "degeneracy": getattr(transform, "degeneracy", None),
                    "inlier_fraction": None if pair.all_inliers is None else float(pair.all_inliers.mean())}
-        entries += [(f"metrics/{k}", "", rr.Scalars(float(v))) for k, v in metrics.items() if v is not None]
-        self._step(step, entries)
+        entries += [(f"metrics/{k}", "Scalars", {"scalars": [float(v)]}) for k, v in metrics.items() if v is not None]
+        self._add(step, entries)
         if pair.bounds is not None:
             lo, hi = pair.bounds
             self._lo = lo if self._lo is None else np.minimum(self._lo, lo)
@@ -1012,23 +1064,32 @@ class BatchRecording:
         return pair.info()
 
     def log_failure(self, step, pair_id, message) -> None:
-        """Record a pair that failed at ``pair = step``: its message in the summary, its layers cleared."""
+        """Record a pair that failed at ``pair = step``: its message in the summary, its layers empty."""
         text = f"| | |\n|---|---|\n| pair | {pair_id} (step {int(step)}) |\n| **failed** | {message} |"
-        self._step(step, [("summary", "", self._rr.TextDocument(text, media_type="text/markdown"))])
+        self._add(step, [("summary", "TextDocument", {"text": [text], "media_type": ["text/markdown"]})])
 
     def close(self) -> None:
-        """Write the layout, finish the file and move it onto ``path``. Idempotent."""
+        """Write the buffered pairs and the layout, finish the file and move it onto ``path``. Idempotent."""
         if self._rec.closed:
             return
-        bounds = None if self._lo is None else (self._lo, self._hi)
-        self._rec.send_blueprint(_blueprint(self._rec, bounds=bounds, up=self.up, offset=self._offset,
-                                            kinds=self._kinds, batch=True))
+        try:
+            self._flush()
+            bounds = None if self._lo is None else (self._lo, self._hi)
+            kinds: dict = {}
+            for path, arch in self._known:
+                kinds.setdefault(path, set()).add(arch)
+            self._rec.send_blueprint(_blueprint(self._rec, bounds=bounds, up=self.up, offset=self._offset,
+                                                kinds=kinds, batch=True))
+        except BaseException:
+            self._rec.discard()
+            raise
         self._rec.close()
 
     def discard(self) -> None:
+        """Abandon the recording: remove the temporary file, leave ``path`` untouched. Idempotent."""
         self._rec.discard()
 
-    def __enter__(self) -> "BatchRecording":
+    def __enter__(self) -> BatchRecording:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:

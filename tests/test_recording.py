@@ -444,9 +444,9 @@ def test_batch_recording_of_three_pairs(tmp_path):
     assert_verified(path)
 
     data = read_temporal(path)
-    for metric in ("rmse", "max", "degeneracy"):
-        assert sorted(data[f"metrics/{metric}"]["Scalars:scalars"]) == [0, 1, 2], metric
-    assert list(data["metrics/inlier_fraction"]["Scalars:scalars"]) == [1]
+    for metric in ("rmse", "max", "degeneracy"):   # a failed pair has none (a gap in the plots)
+        assert [k for k, v in sorted(data[f"metrics/{metric}"]["Scalars:scalars"].items()) if v] == [0, 1, 2]
+    assert [k for k, v in data["metrics/inlier_fraction"]["Scalars:scalars"].items() if v] == [1]
     assert data["metrics/inlier_fraction"]["Scalars:scalars"][1] == [pytest.approx(150 / 200, abs=0.02)]
     assert data["metrics/rmse"]["Scalars:scalars"][0][0] < 1e-3
     texts = data["summary"]["TextDocument:text"]
@@ -456,16 +456,16 @@ def test_batch_recording_of_three_pairs(tmp_path):
     positions = data["scene/source"]["Points3D:positions"]
     assert len(positions[0]) == 300 and len(positions[1]) == 200 and positions[2] == []  # points, then a mesh
     assert len(data["scene/source"]["Mesh3D:vertex_positions"][2]) == 8
-    assert 1 in data["scene/aligned/outliers"]["Points3D:positions"]
-    cleared = {e for e, comp in data.items() if any(k.startswith("Clear:") for k in comp)}
-    assert {"scene/aligned/outliers", "scene/aligned/inliers", "scene/source"} <= cleared
+    outliers = data["scene/aligned/outliers"]["Points3D:positions"]
+    assert len(outliers[1]) == 50 and outliers[0] == outliers[2] == outliers[3] == []
+    assert data["scene/source"]["Mesh3D:vertex_positions"][3] == positions[3] == []  # the failed pair: nothing
     # the layout: the two views, and time series of the metrics; the time panel open to scrub
     v = views(path)
     assert {cls for cls, _, _ in v.values()} == {"3D", "2D", "TextDocument", "TimeSeries"}
     ts = {name: q for name, (cls, origin, q) in v.items() if cls == "TimeSeries"}
     assert set(ts) == {"rmse, max", "degeneracy g_H", "inlier fraction"}
     assert ts["rmse, max"] == ["+ $origin/rmse", "+ $origin/max"]
-    assert read_blueprint(path)["time_panel"]["TimePanelBlueprint:state"] == [3]
+    assert read_blueprint(path)["time_panel"]["TimePanelBlueprint:state"] == [2]  # collapsed: the scrub bar
 
 
 def test_batch_recording_keeps_the_shift_and_discards_on_error(tmp_path):
