@@ -6,7 +6,6 @@ Load both files → pair the points (by index or a correspondence file) → chec
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,39 +132,6 @@ def _write_matrix(path, matrix) -> None:
             fh.write(" ".join("%.17g" % v for v in row) + "\n")
 
 
-def format_summary(report: AlignReport) -> str:
-    """The human summary printed by ``rotorreg align``."""
-    d = report.data
-    T = report.transform
-    axis, angle = T.axis_angle
-    m = d["metrics"]
-    lines = [
-        f"rotorreg {d['rotorreg_version']}: {d['method']} method, {m['n']} pairs"
-        + (f" ({m['dropped']} dropped)" if m.get("dropped") else ""),
-        f"  direction    {d['direction']}",
-        f"  rotation     {math.degrees(float(angle)):.9g} deg about [{', '.join('%.9g' % v for v in axis)}]",
-        f"  quaternion   w x y z = [{', '.join('%.12g' % v for v in T.quaternion)}]",
-        f"  translation  [{', '.join('%.12g' % v for v in T.translation)}]",
-    ]
-    if d["scale"] != 1.0 or report.result.scale != 1.0:
-        lines.append(f"  scale        {d['scale']:.12g}")
-    lines += [
-        f"  rmse         before {m['rmse_before']:.6g}  after {m['rmse']:.6g}  (max {m['max']:.6g}, "
-        f"median {m['median']:.6g})",
-        f"  degeneracy   g_H = {d['diagnostics']['degeneracy']:.4g} "
-        + ("(well determined)" if d["diagnostics"]["well_determined"] else "(ILL-DETERMINED)"),
-    ]
-    for w in report.warnings:
-        lines.append(f"  warning      {w}")
-    rob = d.get("robust")
-    if rob:
-        lines.append(f"  robust       {rob['kernel']}: {rob['inliers']} of {m['n']} pairs are inliers "
-                     f"(threshold {rob['threshold']:.6g}, {rob['iterations']} iterations)")
-    if report.written:
-        lines.append("  wrote        " + ", ".join(report.written))
-    return "\n".join(lines)
-
-
 PathLike = Union[str, "os.PathLike[str]"]
 
 
@@ -174,7 +140,8 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
                 inliers_out: PathLike | None = None, correspondences: PathLike | None = None,
                 weights: PathLike | None = None, scale: bool = False, method: str = "rotor", invert: bool = False,
                 drop_invalid: bool = False, allow_degenerate: bool = False, robust: str | None = None,
-                inlier_threshold: float | None = None) -> AlignReport:
+                inlier_threshold: float | None = None, rerun_up: str | None = None,
+                rerun_max_points: int | None = None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
@@ -227,11 +194,12 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
 
     report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
-                  rerun=rerun, inliers_out=inliers_out)
+                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
     return report
 
 
-def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None) -> None:
+def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None,
+                  rerun_up=None, rerun_max_points=None) -> None:
     """Write all outputs or none (:class:`rotorreg.files.OutputGroup`): each is staged first and committed
     only when all were written; the JSON (``output``) is renamed last, as the marker of a complete run."""
     import json
@@ -250,16 +218,18 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
                 for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
-            from .recording import log_alignment, open_recording
+            from .recording import DEFAULT_MAX_POINTS, default_up, log_alignment, open_recording
 
             tmp = group.stage(rerun)
             faces_ok = info["identity"]
-            summary = format_summary(report)
+            notes = [f"{report.data['method']} method: `{src.path}` ({src.format}) → `{tgt.path}` ({tgt.format})"]
             with open_recording(str(tmp)) as rec:
                 log_alignment(rec, P, Q, res, residuals=None,
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
-                              summary="```\n" + summary + "\n```")
+                              up=rerun_up or default_up(tgt.format, src.format),
+                              max_points=rerun_max_points or DEFAULT_MAX_POINTS,
+                              summary="\n".join(f"- {n}" for n in notes + report.warnings))
         if output is not None:
             with open(group.stage(output), "w", encoding="utf-8") as fh:
                 json.dump(report.data, fh, indent=2, allow_nan=False)

@@ -86,6 +86,9 @@ def test_help_imports_no_numpy_and_cli_choices_come_from_the_tables():
     from rotorreg.robust import KERNELS
     assert out[1] == str([[list(ESTIMATORS), list(KERNELS)]] * 2)
     assert list(ESTIMATORS) == list(rotorreg.METHODS)
+    from rotorreg.recording import UP_AXES
+    from rotorreg_cli.main import UP_AXES as CLI_UP_AXES
+    assert tuple(CLI_UP_AXES) == tuple(UP_AXES)
 
 
 def test_version():

@@ -15,6 +15,8 @@ import click
 from rotorreg.estimators import ESTIMATORS
 from rotorreg.robust import KERNELS
 
+UP_AXES = ("x", "y", "z", "-x", "-y", "-z")  # rotorreg.recording.UP_AXES (a test checks)
+
 EXIT_CODES = """\b
 Exit codes:
   0  success
@@ -98,6 +100,10 @@ def estimation_options(fn):
               help="Write the source geometry mapped into the target frame (format by extension).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
               help="Log source, target, aligned source and correspondences to a Rerun .rrd file.")
+@click.option("--up", "rerun_up", type=click.Choice(UP_AXES),
+              help="With --rerun: the up axis [default: by format: y for glTF, PLY, OBJ, OFF; z otherwise].")
+@click.option("--rerun-max-points", type=click.IntRange(min=1), default=1_000_000, show_default=True,
+              help="With --rerun: log at most this many points per layer (evenly subsampled).")
 @click.option("-c", "--correspondences", type=INPUT_PATH,
               help="Pairs 'source_index target_index [weight]' (0-based; text or .npy). "
                    "Default: pair by index.")
@@ -105,14 +111,16 @@ def estimation_options(fn):
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
-def align(source, target, output, as_json, matrix_out, aligned, rerun_path, correspondences, weights,
-          inliers_out, **estimation):
+def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
+          correspondences, weights, inliers_out, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
     Meshes contribute their vertices; faces are kept for --aligned and --rerun.
     """
-    from rotorreg.pipeline import align_files, format_summary
+    from rotorreg.pipeline import align_files
+
+    from .summary import format_summary
 
     report = align_files(
         source,
@@ -125,6 +133,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, corr
         weights=weights,
         inliers_out=inliers_out,
         **estimation,
+        rerun_up=rerun_up,
+        rerun_max_points=rerun_max_points,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)

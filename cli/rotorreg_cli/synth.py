@@ -44,7 +44,9 @@ def synth_command(outdir, *, shape, n, rotation, angle_deg, axis, translation, s
 def demo_command(outdir) -> str:
     """Synthesise a torus pair (random rotation, a little noise), align it, report against the truth."""
     import rotorreg_synth
-    from rotorreg.pipeline import align_files, format_summary
+    from rotorreg.pipeline import align_files
+
+    from .summary import format_summary
 
     out = _make_outdir(outdir)
     pair = rotorreg_synth.make_pair("torus", n=5000, rotation="random", noise=1e-3, seed=7)
@@ -56,6 +58,7 @@ def demo_command(outdir) -> str:
         matrix_out=str(out / "matrix.txt"),
         aligned=str(out / "aligned.ply"),
         rerun=str(out / "alignment.rrd"),
+        rerun_up="z",  # rotorreg_synth's shapes are Z up
     )
     truth = pair.transform
     est = report.result
