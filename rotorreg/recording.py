@@ -345,7 +345,21 @@ def _abandon(stream, tmp_path: str) -> None:
         pass
 
 
-class Recording:
+class _ClosedOnExit:
+    """``with``: :meth:`close` on success, :meth:`discard` on an exception."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        else:
+            self.discard()
+        return False
+
+
+class Recording(_ClosedOnExit):
     """A Rerun recording written to ``path`` (``.rrd``) when closed.
 
     Data goes to a temporary file in the same directory; :meth:`close` finishes it and moves it
@@ -490,16 +504,6 @@ class Recording:
         self._closed = True
         self._finalizer()
 
-    def __enter__(self) -> "Recording":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is None:
-            self.close()
-        else:
-            self.discard()
-        return False
-
     def __repr__(self) -> str:
         return f"Recording({str(self.path)!r}{', closed' if self._closed else ''})"
 
@@ -618,7 +622,8 @@ class _Pair:
         else:
             mags = _magnitudes(residuals)
             if mags.shape != (n,):
-                raise InputError(f"expected `residuals` with one entry per point ({n}), got shape {np.shape(residuals)}")
+                raise InputError(f"expected `residuals` with one entry per point ({n}), "
+                                 f"got shape {np.shape(residuals)}")
         if inliers is None:
             inliers = getattr(transform, "inliers", None)
         if inliers is not None:
@@ -939,7 +944,7 @@ _METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (4
             ("inlier_fraction", (214, 39, 40)))
 
 
-class BatchRecording:
+class BatchRecording(_ClosedOnExit):
     """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
 
     Each :meth:`log_pair` logs the same scene as :func:`log_alignment` at ``pair = step`` (a layer
@@ -1088,16 +1093,6 @@ class BatchRecording:
     def discard(self) -> None:
         """Abandon the recording: remove the temporary file, leave ``path`` untouched. Idempotent."""
         self._rec.discard()
-
-    def __enter__(self) -> BatchRecording:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is None:
-            self.close()
-        else:
-            self.discard()
-        return False
 
     def __repr__(self) -> str:
         return f"BatchRecording({str(self.path)!r}, {self.pairs} pairs{', closed' if self.closed else ''})"

@@ -398,7 +398,8 @@ def test_max_points_subsamples_every_layer(tmp_path, known):
     with open_recording(path) as rec:  # a subsampled mesh is shown as points
         log_alignment(rec, v, T.apply(v), T, source_faces=f, target_faces=f, max_points=4)
     data = read_rrd(path)
-    assert len(data["scene/target"]["Points3D:positions"]) == 4 and "Mesh3D:triangle_indices" not in data["scene/target"]
+    assert len(data["scene/target"]["Points3D:positions"]) == 4
+    assert "Mesh3D:triangle_indices" not in data["scene/target"]
     assert "meshes shown as points" in data["summary"]["TextDocument:text"][0]
     for bad in (0, -3):
         with pytest.raises(InputError, match=f"expected `max_points` >= 1, got {bad}"):
@@ -428,7 +429,8 @@ def test_batch_recording_of_three_pairs(tmp_path):
     v, f = box()
     pairs = []
     src = rng.normal(size=(300, 3))
-    pairs.append(("good", src, Transform(rotation([0, 0, 1], 0.3), [1, 2, 3]).apply(src) + 1e-4 * rng.normal(size=src.shape), {}))
+    good = Transform(rotation([0, 0, 1], 0.3), [1, 2, 3]).apply(src) + 1e-4 * rng.normal(size=src.shape)
+    pairs.append(("good", src, good, {}))
     noisy = rng.normal(size=(200, 3))
     tgt = Transform(rotation([1, 0, 0], 0.5), [0, 0, 0]).apply(noisy)
     tgt[::4] = rng.uniform(-4, 4, size=(50, 3))
@@ -733,8 +735,10 @@ def test_align_up_and_max_points_options(tmp_path, known):
     io.save(a, source)
     io.save(b, target)
     exe = str(Path(sys.executable).with_name("rotorreg"))
-    run = lambda *args: subprocess.run([exe, "align", str(a), str(b), *map(str, args)], capture_output=True,  # noqa: E731
-                                       text=True, env=_cli_env(), timeout=120)
+    def run(*args):
+        return subprocess.run([exe, "align", str(a), str(b), *map(str, args)], capture_output=True, text=True,
+                              env=_cli_env(), timeout=120)
+
     proc = run("--rerun", tmp_path / "r.rrd", "--up", "w")
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
     assert "--up" in proc.stderr and "'w'" in proc.stderr and "'-z'" in proc.stderr
