@@ -327,8 +327,9 @@ def bench_cli(echo, quick=False):
     echo(f"  memory: python+numpy+click {rss_base:.1f} MiB + 5 x {arrays_mib:.1f} MiB arrays = {limit:.1f} MiB limit;"
          f" align used {rss_align:.1f} MiB ({'within' if rss_align <= limit else 'OVER'})")
     per_m = 1e6 / n
-    echo(f"  with --rerun             {_fmt_time(t_rerun):>11}   extra {_fmt_time((t_rerun - t_align) * per_m)} and "
-         f"{size * per_m / 2**20:.1f} MiB of .rrd per million points; peak RSS {rss_rerun:.1f} MiB")
+    echo(f"  with --rerun             {_fmt_time(t_rerun):>11}   extra {_fmt_time((t_rerun - t_align) * per_m)} "
+         f"(target <= 1 s) and {size * per_m / 2**20:.1f} MiB of .rrd per million points (target <= 40); "
+         f"peak RSS {rss_rerun:.1f} MiB")
     echo("")
 
 
