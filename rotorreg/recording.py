@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DependencyError, FileError, InputError
+from .files import OutputGroup
 
 __all__ = [
     "Recording",
@@ -331,18 +332,13 @@ def _even_subsample(n: int, k: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # recordings
 # --------------------------------------------------------------------------------------------------
-def _abandon(stream, tmp_path: str) -> None:
+def _abandon(stream, group) -> None:
     """Close the file sink and remove the temporary file (also run if a Recording is never closed)."""
     try:
         stream.disconnect()
     except Exception:  # pragma: no cover - best effort during cleanup / interpreter shutdown
         pass
-    try:
-        os.unlink(tmp_path)
-    except FileNotFoundError:
-        pass
-    except OSError:  # pragma: no cover
-        pass
+    group.discard()
 
 
 class _ClosedOnExit:
@@ -362,9 +358,10 @@ class _ClosedOnExit:
 class Recording(_ClosedOnExit):
     """A Rerun recording written to ``path`` (``.rrd``) when closed.
 
-    Data goes to a temporary file in the same directory; :meth:`close` finishes it and moves it
-    onto ``path`` atomically (``os.replace``). Used as a context manager, an exception inside the
-    ``with`` block discards the temporary file and leaves an existing ``path`` untouched.
+    Data goes to a temporary file staged by :class:`rotorreg.files.OutputGroup`; :meth:`close` finishes
+    it and commits it onto ``path`` (atomically for a regular file; a link is written through, a device
+    written to). Used as a context manager, an exception inside the ``with`` block discards the
+    temporary file and leaves an existing ``path`` untouched.
     ``log_*`` data is logged static (on every timeline) until :meth:`set_time` picks a timeline step.
 
     Raises :class:`~rotorreg.errors.DependencyError` if ``rerun`` cannot be imported and
@@ -382,22 +379,21 @@ class Recording(_ClosedOnExit):
                 f"writing a Rerun recording needs the `rerun-sdk` package: {_INSTALL_HINT} ({e})") from e
         self._rr = rr
         self.path = Path(path)
-        if self.path.is_dir():
-            raise FileError(self.path, "is a directory, expected an .rrd file path")
-        self._tmp_path = str(self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:12]}.tmp"))
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
         if not stream.is_enabled():
             raise FileError(self.path, f"cannot write a recording: Rerun logging is disabled by the environment "
                                        f"(RERUN={os.environ.get('RERUN', '')!r}); unset RERUN")
+        self._group = OutputGroup()
+        self._tmp_path = str(self._group.stage(self.path))
         try:
             stream.save(self._tmp_path)
         except (RuntimeError, OSError) as e:
-            _abandon(stream, self._tmp_path)
+            _abandon(stream, self._group)
             raise FileError(self.path, f"cannot create the recording: {e}") from e
         self._stream = stream
         self._closed = False
         self._static = True
-        self._finalizer = weakref.finalize(self, _abandon, stream, self._tmp_path)
+        self._finalizer = weakref.finalize(self, _abandon, stream, self._group)
 
     # --- logging ---------------------------------------------------------------------------
     def _log(self, entity_path: str, *archetypes) -> None:
@@ -493,12 +489,8 @@ class Recording(_ClosedOnExit):
         except Exception as e:
             self._finalizer()
             raise FileError(self.path, f"cannot finish the recording: {e}") from e
-        try:
-            os.replace(self._tmp_path, self.path)
-        except OSError as e:
-            self._finalizer()
-            raise FileError(self.path, f"cannot move the finished recording into place: {e}") from e
         self._finalizer.detach()
+        self._group.commit()
 
     def discard(self) -> None:
         """Abandon the recording: remove the temporary file, leave ``path`` untouched. Idempotent."""
