@@ -571,3 +571,12 @@ def test_the_batch_package_and_the_local_parent_load_no_numpy(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert len(read_results(tmp_path / "r.jsonl")) == 4
+
+
+def test_batch_recording_path_is_checked_before_any_pair_runs(tmp_path):
+    rng = np.random.default_rng(13)
+    manifest, _ = _pairs_manifest(tmp_path, 2, rng)
+    for rrd, words in ((manifest, "expected a .rrd"), (tmp_path / "no" / "b.rrd", "does not exist")):
+        proc = run("batch", manifest, "-o", tmp_path / "r.jsonl", "--rerun", rrd)
+        assert proc.returncode == 2 and words in proc.stderr, proc.stderr
+        assert not (tmp_path / "r.jsonl").exists()

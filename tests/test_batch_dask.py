@@ -315,3 +315,26 @@ def test_without_distributed_scheduler_says_what_to_install(tmp_path):
     msg = one_error_line(proc)
     assert "--scheduler" in msg and "pip install 'rotorreg[dask]'" in msg, msg
     assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_batch_recording_is_the_same_for_both_engines(tmp_path, cluster, data):
+    """Guards `batch --rerun`: one recording with a `pair` timeline, one step per manifest pair (the
+    failed one included), made from the results: the same steps and metrics whatever the engine."""
+    from test_recording import assert_verified, read_temporal
+
+    manifest, _ = data
+    got = {}
+    for engine, args in (("local", ["-j", "2"]), ("dask", ["--scheduler", cluster.address])):
+        rrd = tmp_path / f"{engine}.rrd"
+        proc = run("batch", manifest, "-o", tmp_path / f"{engine}.jsonl", "--rerun", rrd, "--rerun-max-points", "500",
+                   *args, *ALIGN)
+        assert proc.returncode == 1, proc.stderr                  # the bad pair
+        assert f"recording of {PAIRS + 1} pairs" in proc.stdout
+        assert_verified(rrd)
+        got[engine] = read_temporal(rrd)
+    for engine in got:
+        rmse = got[engine]["metrics/rmse"]["Scalars:scalars"]
+        assert sorted(k for k, v in rmse.items() if v) == list(range(PAIRS))   # the failed pair has no metric
+        assert "**failed**" in got[engine]["summary"]["TextDocument:text"][PAIRS][0]
+        assert max(len(v) for v in got[engine]["scene/source"]["Points3D:positions"].values()) <= 500
+    assert got["local"]["metrics/rmse"] == got["dask"]["metrics/rmse"]

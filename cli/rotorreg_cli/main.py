@@ -160,9 +160,15 @@ BATCH_EXIT_CODES = EXIT_CODES.replace(
               help="Run the pairs on the workers of this Dask scheduler (tcp://HOST:8786) instead; needs "
                    "rotorreg[dask], and every worker must see the files at the same paths.")
 @click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
+              help="Write one Rerun recording of the whole batch: a 'pair' timeline, one step per pair, "
+                   "with per-pair metrics plotted.")
+@click.option("--up", "rerun_up", type=click.Choice(UP_AXES), help="With --rerun: the up axis [default: by format].")
+@click.option("--rerun-max-points", type=click.IntRange(min=1), default=None,
+              help="With --rerun: points per layer and pair [default: 50000].")
 @estimation_options
 @click.pass_context
-def batch(ctx, manifest, results, jobs, scheduler, resume, **estimation):
+def batch(ctx, manifest, results, jobs, scheduler, resume, rerun_path, rerun_up, rerun_max_points, **estimation):
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
@@ -194,6 +200,9 @@ def batch(ctx, manifest, results, jobs, scheduler, resume, **estimation):
                 resume=resume,
                 options=estimation,
                 progress=bar if sys.stderr.isatty() else None,
+                rerun=rerun_path,
+                rerun_up=rerun_up,
+                rerun_max_points=rerun_max_points,
             )
     except BatchInterrupted as exc:
         bar.close()

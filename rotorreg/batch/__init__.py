@@ -18,7 +18,7 @@ import os
 import time
 from contextlib import nullcontext
 
-from ..errors import UsageError
+from ..errors import RotorregError, UsageError
 from .manifest import FIELDS, REQUIRED_FIELDS, read_manifest
 from .results import (
     BatchInterrupted,
@@ -56,8 +56,22 @@ def _engine(engine, jobs, scheduler, client):
     raise UsageError(f"engine {engine!r}: expected one of {', '.join(map(repr, ENGINES))}")
 
 
+def _check_recording_path(rrd, manifest, results):
+    from ..files import check_output, same_file
+
+    if not rrd.lower().endswith(".rrd"):
+        raise UsageError(f"--rerun {rrd}: expected a .rrd file name")
+    try:
+        check_output(rrd, f"--rerun {rrd}")
+    except RotorregError as exc:
+        raise UsageError(str(exc)) from None
+    for name, path in (("the manifest", manifest), ("the results file", results)):
+        if same_file(rrd, path):
+            raise UsageError(f"--rerun {rrd}: is {name}; give the recording its own file")
+
+
 def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=None, resume=False, options=None,
-        progress=None) -> BatchSummary:
+        progress=None, rerun=None, rerun_up=None, rerun_max_points=None) -> BatchSummary:
     """Align every pair of ``manifest``, appending one JSON record per pair to ``results``.
 
     Parameters
@@ -82,6 +96,12 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
         scale, robust, inlier_threshold, invert, drop_invalid, allow_degenerate).
     progress : callable, optional
         ``progress(done, total, failed)``, called in this process at the start and after each record.
+    rerun : str or os.PathLike, optional
+        Also write one Rerun recording of the batch: a ``pair`` timeline with one step per manifest
+        pair and the per-pair metrics plotted over it (:func:`rotorreg.batch.recording.record_batch`),
+        made after the pairs ran, from the results file.
+    rerun_up, rerun_max_points
+        The recording's up axis (default by file format) and points per layer and pair.
 
     Returns
     -------
@@ -104,6 +124,8 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
     options = dict(options or {})
     runner = _engine(engine, jobs, scheduler, client)
     check_results_path(results, manifest)
+    if rerun is not None:
+        _check_recording_path(os.fspath(rerun), manifest, results)
     pairs = read_manifest(manifest)
     check_results_against_pairs(results, pairs)
 
@@ -132,6 +154,12 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
             raise BatchInterrupted(tally.done, len(todo), results) from exc
         finally:
             writer.close()
+    if rerun is not None:
+        from .recording import record_batch
+
+        logged = record_batch(pairs, results, os.fspath(rerun), options=options, up=rerun_up,
+                              max_points=rerun_max_points)
+        notes.append(f"recording of {logged} pairs in {os.fspath(rerun)}")
     return BatchSummary(ok=tally.ok, failed=tally.failed + len(failed_before),
                         skipped=len(skipped) - len(failed_before), seconds=time.perf_counter() - t0,
                         results=results, failed_before=len(failed_before),
