@@ -25,14 +25,12 @@ Dask is imported only here, and only when the engine starts.
 
 from __future__ import annotations
 
-import math
 import secrets
 import time
-from collections import deque
 
 from ..errors import DependencyError, RotorregError, UsageError
 from .manifest import one_line
-from .task import align_chunk, one_blas_thread
+from .task import Chunks, align_chunk, one_blas_thread
 
 __all__ = ["DaskEngine"]
 
@@ -154,41 +152,24 @@ class DaskEngine:
         """Align every pair of ``todo`` on the cluster, recording each through ``tally``."""
         distributed = _distributed()
         client = self.client
-        queue = deque(todo)
-        suspects = deque()        # pairs of a chunk whose workers kept dying: rerun one at a time, alone
-        per_pair = None           # measured seconds per pair (moving average)
+        chunks = Chunks(todo, _CHUNK_SECONDS, _MAX_CHUNK)
         inflight = {}             # future -> (chunk, alone)
         token = secrets.token_hex(6)
         count = 0
         threads, asked = self._threads(), time.monotonic()
-
-        def next_chunk(window):
-            size = 1 if per_pair is None else int(_CHUNK_SECONDS / max(per_pair, 1e-6))
-            size = max(1, min(size, _MAX_CHUNK, math.ceil(len(queue) / window)))
-            return [queue.popleft() for _ in range(min(size, len(queue)))]
 
         def fill():
             nonlocal count, threads, asked
             if time.monotonic() - asked > _REFRESH_SECONDS:
                 threads, asked = self._threads(), time.monotonic()
             window = max(2, _PER_THREAD * threads)
-            while len(inflight) < window:
-                alone = bool(suspects)
-                if alone:
-                    if inflight:
-                        return
-                    chunk = [suspects.popleft()]
-                elif queue:
-                    chunk = next_chunk(window)
-                else:
-                    return
+            while (nxt := chunks.next(len(inflight), window)) is not None:
                 count += 1
-                fut = client.submit(_run_chunk, chunk, options, key=f"rotorreg-batch-{token}-{count}", pure=False)
-                inflight[fut] = (chunk, alone)
+                fut = client.submit(_run_chunk, nxt[0], options, key=f"rotorreg-batch-{token}-{count}", pure=False)
+                inflight[fut] = nxt
 
         def collect(fut):
             """Record a finished task's pairs; ``KilledWorker``: rerun them alone, or record the pair alone."""
-            nonlocal per_pair
             chunk, alone = inflight.pop(fut)
             try:
                 seconds, out = fut.result()
@@ -196,7 +177,7 @@ class DaskEngine:
                 if alone:
                     tally.record_error(chunk[0], WORKER_DIED.format(attempts=exc.allowed_failures + 1))
                 else:
-                    suspects.extend(chunk)
+                    chunks.lost(chunk)
                 return
             except (distributed.CancelledError, OSError) as exc:
                 raise self._lost(exc, tally) from exc
@@ -208,8 +189,7 @@ class DaskEngine:
                 fut.release()
             for pair_id, status, line in out:
                 tally.record(pair_id, status, line)
-            t = seconds / max(1, len(out))
-            per_pair = t if per_pair is None else 0.7 * per_pair + 0.3 * t
+            chunks.measured(seconds, len(out))
 
         idle_since = None         # since when the cluster has had no worker, while tasks wait
         try:

@@ -16,15 +16,13 @@ in progress, re-raises) and exit by themselves within a second when the parent d
 
 from __future__ import annotations
 
-import math
 import os
 import sys
-from collections import deque
 from contextlib import contextmanager
 
 from ..errors import RotorregError
 from .manifest import one_line
-from .task import THREAD_VARS, align_chunk, align_pair
+from .task import THREAD_VARS, Chunks, align_chunk, align_pair
 
 __all__ = ["LocalEngine", "default_jobs", "START_METHOD"]
 
@@ -192,18 +190,10 @@ def _run_pool(todo, options, jobs, tally, method):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    queue = deque(todo)
-    suspects = deque()        # pairs of chunks lost with a dead worker: rerun one at a time
-    per_pair = None           # measured seconds per pair (moving average)
+    chunks = Chunks(todo, _CHUNK_SECONDS, _MAX_CHUNK)
     window = 2 * jobs
     ctx = _mp_context(method)
-
-    def next_chunk():
-        size = 1 if per_pair is None else int(_CHUNK_SECONDS / max(per_pair, 1e-6))
-        size = max(1, min(size, _MAX_CHUNK, math.ceil(len(queue) / window)))
-        return [queue.popleft() for _ in range(min(size, len(queue)))]
-
-    while queue or suspects:
+    while chunks:
         with _single_threaded_blas():
             executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                                            initargs=(os.getpid(),))
@@ -212,19 +202,10 @@ def _run_pool(todo, options, jobs, tally, method):
         try:
             _check_workers_start(executor)
             while True:
-                while len(inflight) < window and not broken:
-                    alone = bool(suspects)
-                    if alone:
-                        if inflight:
-                            break
-                        chunk = [suspects.popleft()]
-                    elif queue:
-                        chunk = next_chunk()
-                    else:
-                        break
+                while not broken and (nxt := chunks.next(len(inflight), window)) is not None:
                     with _single_threaded_blas():     # workers start lazily, on submit
-                        fut = executor.submit(align_chunk, chunk, options)
-                    inflight[fut] = (chunk, alone)
+                        fut = executor.submit(align_chunk, nxt[0], options)
+                    inflight[fut] = nxt
                 if not inflight:
                     break
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
@@ -237,7 +218,7 @@ def _run_pool(todo, options, jobs, tally, method):
                         if alone:
                             tally.record_error(chunk[0], WORKER_DIED)
                         else:
-                            suspects.extend(chunk)
+                            chunks.lost(chunk)
                         continue
                     except Exception as exc:  # noqa: BLE001 - e.g. a pickling problem: fail the chunk, go on
                         for pair in chunk:
@@ -245,8 +226,7 @@ def _run_pool(todo, options, jobs, tally, method):
                         continue
                     for pair_id, status, line in out:
                         tally.record(pair_id, status, line)
-                    t = seconds / max(1, len(out))
-                    per_pair = t if per_pair is None else 0.7 * per_pair + 0.3 * t
+                    chunks.measured(seconds, len(out))
                 if broken and not inflight:
                     break
         except KeyboardInterrupt:

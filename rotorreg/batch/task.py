@@ -7,14 +7,16 @@ they never raise for a bad pair (its record is an error record) and return bytes
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
+from collections import deque
 
 from .manifest import one_line
 from .results import error_record
 
-__all__ = ["align_pair", "align_chunk", "THREAD_VARS", "one_blas_thread"]
+__all__ = ["align_pair", "align_chunk", "Chunks", "THREAD_VARS", "one_blas_thread"]
 
 #: Environment variables set to 1 (unless already set) for worker processes: one BLAS thread each.
 THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
@@ -91,3 +93,48 @@ def one_blas_thread():
         except ImportError:
             return
         threadpool_limits(limits=1, user_api="blas")
+
+
+class Chunks:
+    """What an engine sends next: chunks of pairs sized from the measured time per pair, and the
+    suspects (the pairs of a chunk lost with a dying worker) one at a time, alone.
+
+    Parameters
+    ----------
+    todo : list of dict
+        The pairs to send.
+    seconds : float
+        Aim for this much work per chunk (one pair per chunk until measured).
+    most : int
+        Pairs per chunk at most.
+    """
+
+    def __init__(self, todo, seconds, most):
+        self.queue, self.suspects = deque(todo), deque()
+        self.seconds, self.most = seconds, most
+        self.per_pair = None       # measured seconds per pair (moving average)
+
+    def __bool__(self):
+        return bool(self.queue or self.suspects)
+
+    def next(self, inflight, window):
+        """``(chunk, alone)`` to send now with ``inflight`` tasks out of ``window``, or ``None``.
+
+        A suspect goes out alone (nothing else in flight), so that its worker's death is its own.
+        """
+        if self.suspects:
+            return None if inflight else ([self.suspects.popleft()], True)
+        if not self.queue or inflight >= window:
+            return None
+        size = 1 if self.per_pair is None else int(self.seconds / max(self.per_pair, 1e-6))
+        size = max(1, min(size, self.most, math.ceil(len(self.queue) / window)))
+        return [self.queue.popleft() for _ in range(min(size, len(self.queue)))], False
+
+    def lost(self, chunk):
+        """The pairs of a chunk whose worker died: each is sent again, alone."""
+        self.suspects.extend(chunk)
+
+    def measured(self, seconds, pairs):
+        """A chunk of ``pairs`` took ``seconds`` of work."""
+        t = seconds / max(1, pairs)
+        self.per_pair = t if self.per_pair is None else 0.7 * self.per_pair + 0.3 * t
