@@ -1,8 +1,10 @@
-"""``rotorreg batch`` against a shell loop of ``rotorreg align``, measured side by side in one run.
+"""``rotorreg batch`` against a shell loop of ``rotorreg align``, and its engines, measured side by side in one run.
 
 Targets (issue): on 1,000 pairs of 10,000-point binary float64 PLY files, ``rotorreg batch -j 1`` at
-least 5x faster than a shell loop calling ``rotorreg align`` once per pair, and ``-j 2`` at least
-1.6x faster than ``-j 1`` on two cores. The shell loop is timed on a subset and extrapolated (its
+least 5x faster than a shell loop calling ``rotorreg align`` once per pair, ``-j 2`` at least 1.6x
+faster than ``-j 1`` on two cores, and ``--scheduler`` on a local Dask cluster of two single-threaded
+worker processes (``dask scheduler`` + 2 ``dask worker --nthreads 1`` on 127.0.0.1, started before the
+clock) at most 1.5x the time of ``-j 2``. The shell loop is timed on a subset and extrapolated (its
 cost per pair is one process start, which does not depend on the pair). Wall times of the real
 executable; the batch runs are the best of three, interleaved (one with ``quick``). Nothing here asserts.
 """
@@ -12,6 +14,8 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -64,6 +68,58 @@ def _count(results):
     return ok, failed
 
 
+class _DaskCluster:
+    """``dask scheduler`` and ``workers`` single-threaded ``dask worker`` processes on 127.0.0.1 (a context)."""
+
+    def __init__(self, workers=2):
+        self.workers = workers
+        self.procs = []
+
+    def __enter__(self):
+        import distributed
+
+        dask = str(Path(sys.executable).with_name("dask"))
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.address = f"tcp://127.0.0.1:{port}"
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True}
+        try:
+            self.procs.append(subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                                "--no-dashboard", "--dashboard-address", "127.0.0.1:0"], **quiet))
+            for i in range(self.workers):
+                self.procs.append(subprocess.Popen([dask, "worker", self.address, "--host", "127.0.0.1", "--nthreads",
+                                                    "1", "--no-dashboard", "--name", f"bench{i}"], **quiet))
+            with distributed.Client(self.address, timeout=30, set_as_default=False) as client:
+                client.wait_for_workers(self.workers, timeout=60)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        for proc in self.procs:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        return False
+
+
+def _dask_available():
+    try:
+        import distributed  # noqa: F401
+    except ImportError as exc:
+        return f"distributed cannot be imported ({exc}): pip install -e '.[dask]'"
+    return None
+
+
 def bench_batch_files(echo, quick=False):
     """Print the times of a shell loop of ``rotorreg align``, ``rotorreg batch -j 1`` and ``-j 2`` and their ratios."""
     exe = str(Path(sys.executable).with_name("rotorreg"))
@@ -88,14 +144,19 @@ def bench_batch_files(echo, quick=False):
         loop_errors = proc.stderr.strip()
         per_loop = t_loop / subset
 
-        times = {1: None, 2: None}
+        no_dask = _dask_available()
+        runs = {1: ["-j", "1"], 2: ["-j", "2"]}
+        times = {1: None, 2: None, "dask": None}
         checks = {}
-        for _ in range(repeat):          # interleaved, so that a busy spell on the machine hits both
-            for jobs in (1, 2):
-                results = tmp / f"results-j{jobs}.jsonl"
-                t, proc = _wall([exe, "batch", str(manifest), "-o", str(results), "-j", str(jobs)])
-                times[jobs] = t if times[jobs] is None else min(times[jobs], t)
-                checks[jobs] = (proc.returncode, _count(results), proc.stderr.strip())
+        with (_DaskCluster(workers=2) if no_dask is None else _Nothing()) as cluster:
+            if no_dask is None:
+                runs["dask"] = ["--scheduler", cluster.address]
+            for _ in range(repeat):          # interleaved, so that a busy spell on the machine hits all
+                for label, args in runs.items():
+                    results = tmp / f"results-{label}.jsonl"
+                    t, proc = _wall([exe, "batch", str(manifest), "-o", str(results), *args])
+                    times[label] = t if times[label] is None else min(times[label], t)
+                    checks[label] = (proc.returncode, _count(results), proc.stderr.strip())
 
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
     echo(f"rotorreg batch: {count} pairs of {n}-point binary float64 PLY files ({cores} cores, load average "
@@ -110,11 +171,25 @@ def bench_batch_files(echo, quick=False):
     echo(f"  rotorreg batch -j 2           {t2:.2f} s = {t2 / count * 1e3:.2f} ms/pair   "
          f"speed-up over -j 1 = {t1 / t2:.2f}x (target >= 1.6 on two cores"
          + (f"; this machine has {cores}" if cores < 2 else "") + ")")
-    for jobs, (rc, (ok, failed), err) in checks.items():
+    td = times["dask"]
+    if td is None:
+        echo(f"  rotorreg batch --scheduler    not measured: {no_dask}")
+    else:
+        echo(f"  rotorreg batch --scheduler    {td:.2f} s = {td / count * 1e3:.2f} ms/pair   "
+             f"time / -j 2 = {td / t2:.2f}x (target <= 1.5; a local Dask cluster of 2 single-threaded workers)")
+    for label, (rc, (ok, failed), err) in checks.items():
         if rc != 0 or ok != count:
-            echo(f"    warning: -j {jobs} exited {rc} with {ok} ok, {failed} failed records: {err[:200]}")
+            echo(f"    warning: {' '.join(runs[label])} exited {rc} with {ok} ok, {failed} failed records: {err[:200]}")
     echo("")
-    return {"loop_per_pair": per_loop, "j1": t1, "j2": t2, "pairs": count}
+    return {"loop_per_pair": per_loop, "j1": t1, "j2": t2, "dask": td, "pairs": count}
+
+
+class _Nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 if __name__ == "__main__":  # pragma: no cover
