@@ -520,6 +520,21 @@ def test_progress_callback_bar_and_summary_in_process(tmp_path, capsys):
     assert capsys.readouterr() == ("", "")
 
 
+def test_each_id_is_written_once_whatever_an_engine_delivers_twice(tmp_path):
+    from rotorreg.batch.results import ResultsWriter, Tally
+
+    writer = ResultsWriter(str(tmp_path / "r.jsonl"), truncate=True)
+    tally = Tally(writer, 2)
+    pair = {"id": "a", "source": "s.ply", "target": "t.ply"}
+    assert tally.record("a", "ok", b'{"id": "a", "status": "ok"}\n')
+    assert not tally.record("a", "ok", b'{"id": "a", "status": "ok"}\n')     # e.g. a rerun task
+    assert not tally.record_error(pair, "late duplicate")
+    assert tally.record_error(dict(pair, id="b"), "bad")
+    writer.close()
+    assert [r["id"] for r in read_results(tmp_path / "r.jsonl")] == ["a", "b"]
+    assert (tally.ok, tally.failed, tally.failed_ids) == (1, 1, ["b"])
+
+
 def test_contradicting_engine_arguments_are_usage_errors(tmp_path):
     from rotorreg.batch import run
     from rotorreg.errors import UsageError

@@ -5,7 +5,8 @@ processes, :mod:`rotorreg.batch.local`) and ``"dask"`` (the workers of a Dask di
 :mod:`rotorreg.batch.dask`). Whatever the engine, this process reads the manifest
 (:mod:`rotorreg.batch.manifest`), is the only writer of the results (:mod:`rotorreg.batch.results`),
 writes each id once, and gives the same records (they carry no timing); the workers run
-:mod:`rotorreg.batch.task`. Importing this package loads neither numpy nor dask.
+:mod:`rotorreg.batch.task`. Nothing in this package imports numpy or dask when imported, and
+the local engine's parent never loads numpy (its workers do).
 
 Results
     One JSON object per line: the ``rotorreg align --json`` object plus ``id``, ``status: "ok"`` and
