@@ -136,6 +136,22 @@ def _temp_name(real: Path) -> str:
     return name
 
 
+@contextmanager
+def _signals_held():
+    """SIGINT, SIGTERM and SIGHUP are delivered only after the block (main thread; elsewhere a no-op)."""
+    import signal
+    import threading
+
+    held = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    mask = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held) if mask else None
+    try:
+        yield
+    finally:
+        if mask:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class _Staged:
     """One output of an :class:`OutputGroup`: the user's path, where it really goes, and its temporary file."""
 
@@ -197,35 +213,35 @@ class OutputGroup:
         check_output(path)
         real = resolve_output(path)
         regular = is_regular_destination(real)
+        with _signals_held():       # a signal between creating the file and noting it would leak it
+            if regular:
+                tmp = real.parent / _temp_name(real)
+                flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+                try:    # O_EXCL: never clobber anything; 0o666 lets the umask apply as for any new file
+                    os.close(os.open(tmp, flags, 0o666))
+                except OSError as exc:
+                    raise FileError(path, f"cannot write: {one_line(exc)}") from exc
+            else:
+                import tempfile
+
+                fd, name = tempfile.mkstemp(prefix=".rotorreg.", suffix=Path(os.fspath(path)).suffix)
+                os.close(fd)
+                tmp = Path(name)
+            self._staged.append(_Staged(path, real, tmp, regular))
         if regular:
-            tmp = real.parent / _temp_name(real)
-            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-            try:    # O_EXCL: never clobber anything; 0o666 lets the umask apply as for any new file
-                os.close(os.open(tmp, flags, 0o666))
-            except OSError as exc:
-                raise FileError(path, f"cannot write: {one_line(exc)}") from exc
             with suppress(OSError):
                 if real.exists():
                     os.chmod(tmp, stat.S_IMODE(real.stat().st_mode))
-        else:
-            import tempfile
-
-            fd, name = tempfile.mkstemp(prefix=".rotorreg.", suffix=Path(os.fspath(path)).suffix)
-            os.close(fd)
-            tmp = Path(name)
-        self._staged.append(_Staged(path, real, tmp, regular))
         return tmp
 
     def discard(self) -> None:
-        for s in self._staged:
-            with suppress(OSError):
-                os.unlink(s.tmp)
-        self._staged.clear()
+        with _signals_held():
+            for s in self._staged:
+                with suppress(OSError):
+                    os.unlink(s.tmp)
+            self._staged.clear()
 
     def commit(self) -> None:
-        import signal
-        import threading
-
         try:
             for s in self._staged:
                 if not s.regular:
@@ -237,19 +253,13 @@ class OutputGroup:
                             os.fsync(fh.fileno())
                     except OSError as exc:
                         raise FileError(s.path, f"cannot write: {one_line(exc)}") from exc
-            held = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-            mask = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
-            old = signal.pthread_sigmask(signal.SIG_BLOCK, held) if mask else None
-            try:
+            with _signals_held():
                 for s in self._staged:
                     if s.regular:
                         try:
                             os.replace(s.tmp, s.real)
                         except OSError as exc:
                             raise FileError(s.path, f"cannot write: {one_line(exc)}") from exc
-            finally:
-                if mask:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, old)
             for folder in {s.real.parent for s in self._staged if s.regular}:
                 _fsync_dir(folder)
         finally:

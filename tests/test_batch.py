@@ -317,9 +317,12 @@ def test_resume_after_a_partial_results_file(tmp_path):
     assert proc.stdout.startswith("batch: 0 ok, 0 failed, 8 skipped"), proc.stdout
     assert results.read_bytes() == before
 
-    # without --resume the file is replaced, not appended to
+    # without --resume an existing file is refused; with --force it is replaced, not appended to
     results.write_text('{"id": "stale", "status": "ok"}\n')
     proc = run("batch", manifest, "-o", results, "-j", "1")
+    assert proc.returncode == 2 and "--force replaces it" in proc.stderr
+    assert results.read_text() == '{"id": "stale", "status": "ok"}\n'
+    proc = run("batch", manifest, "-o", results, "-j", "1", "--force")
     assert proc.returncode == 0
     assert set(by_id(read_results(results))) == set(ids)
 
@@ -510,7 +513,7 @@ def test_progress_callback_bar_and_summary_in_process(tmp_path, capsys):
 
     # the command line's bar draws from the same callback
     bar = ProgressBar()
-    summary = run(manifest, tmp_path / "r.jsonl", jobs=1, progress=bar)
+    summary = run(manifest, tmp_path / "r.jsonl", jobs=1, progress=bar, force=True)
     bar.close()
     err = capsys.readouterr().err
     assert "\r[" in err and "6/6, 1 failed" in err and err.endswith("\n")
@@ -595,3 +598,80 @@ def test_batch_recording_path_is_checked_before_any_pair_runs(tmp_path):
         proc = run("batch", manifest, "-o", tmp_path / "r.jsonl", "--rerun", rrd)
         assert proc.returncode == 2 and words in proc.stderr, proc.stderr
         assert not (tmp_path / "r.jsonl").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# hardening: outputs never overwrite inputs, resume never deletes what is not ours, one run per file
+
+
+def _digests(folder):
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in Path(folder).iterdir() if p.is_file()}
+
+
+@pytest.mark.parametrize("clash", ["aligned-onto-next-source", "output-is-manifest", "two-outputs-one-file",
+                                   "matrix-onto-weights"])
+def test_manifest_output_clashes_are_refused_before_any_pair_runs(tmp_path, clash):
+    """Guards batch outputs overwriting batch inputs: pair a's --aligned onto pair b's source changed b's
+    input (exit 0), and a pair whose output was the manifest replaced it."""
+    rng = np.random.default_rng(31)
+    a = make_pair(tmp_path, "a", rng)
+    b = make_pair(tmp_path, "b", rng)
+    (tmp_path / "w.txt").write_text("\n".join(["1"] * 40) + "\n")
+    header = ["id", "source", "target", "weights", "output", "matrix_out", "aligned"]
+    row_a = ["a", a[0], a[1], "", "", "", ""]
+    row_b = ["b", b[0], b[1], "w.txt", "", "", ""]
+    if clash == "aligned-onto-next-source":
+        row_a[6] = b[0]
+    elif clash == "output-is-manifest":
+        row_b[4] = "m.csv"
+    elif clash == "two-outputs-one-file":
+        row_a[4] = row_b[4] = "same.json"
+    else:
+        row_a[5] = "w.txt"
+    write_csv(tmp_path / "m.csv", header, [row_a, row_b])
+    before = _digests(tmp_path)
+    proc = run("batch", tmp_path / "m.csv", "-o", tmp_path / "r.jsonl")
+    msg = proc.stderr.strip()
+    assert len(msg.splitlines()) == 1, msg
+    if clash == "two-outputs-one-file":          # the manifest reader's own check: a bad manifest, exit 1
+        assert proc.returncode == 1 and "line 3" in msg and "give each output its own file" in msg
+    else:
+        assert proc.returncode == 2 and "manifest line" in msg and "never writes over an input" in msg, msg
+    assert _digests(tmp_path) == before and not (tmp_path / "r.jsonl").exists()
+
+
+def test_resume_refuses_a_file_that_is_not_ours_and_leaves_it_alone(tmp_path):
+    """Guards `--resume` on a text file without a final newline: it was erased (taken for a torn line)."""
+    rng = np.random.default_rng(32)
+    manifest, _ = _pairs_manifest(tmp_path, 2, rng)
+    for content in (b"my notes, no final newline", b'{"id": "x", "status": "ok"}\nnot json\n', b"\n\npartial"):
+        results = tmp_path / "notes.txt"
+        results.write_bytes(content)
+        proc = run("batch", manifest, "-o", results, "--resume")
+        assert proc.returncode == 1, proc.stderr
+        assert "not a results file of rotorreg" in proc.stderr or "not a rotorreg batch record" in proc.stderr
+        assert results.read_bytes() == content
+    link = tmp_path / "zero.jsonl"
+    link.symlink_to("/dev/zero")
+    proc = run("batch", manifest, "-o", link, "--resume", timeout=60)
+    assert proc.returncode == 1 and "not a regular file" in proc.stderr
+
+
+def test_a_second_run_on_the_same_results_is_refused_while_the_first_runs(tmp_path):
+    """Guards two runs on one results file: the second truncated the first's records. The first holds
+    an exclusive lock for its whole run; the second is refused and the first completes every record."""
+    rng = np.random.default_rng(33)
+    manifest, ids = _pairs_manifest(tmp_path, 120, rng, n=2000)
+    results = tmp_path / "r.jsonl"
+    first = subprocess.Popen([str(EXE), "batch", str(manifest), "-o", str(results), "-j", "1", "--robust", "tls"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while (not results.exists() or results.stat().st_size == 0) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    second = run("batch", manifest, "-o", results, "--resume")
+    out, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err
+    assert second.returncode == 1 and "locked" in second.stderr, second.stderr
+    assert sorted(r["id"] for r in read_results(results)) == sorted(ids)

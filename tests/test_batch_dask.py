@@ -294,7 +294,7 @@ def test_scheduler_errors_are_one_line_and_touch_no_results(tmp_path):
         (["--scheduler", "localhost"], 2, ["--scheduler localhost", "not a Dask scheduler address", "tcp://HOST"]),
         (["--scheduler", nobody, "-j", "2"], 2, ["-j/--jobs", "--scheduler"]),
     ):
-        proc = run("batch", manifest, "-o", results, *args, env=env)
+        proc = run("batch", manifest, "-o", results, "--force", *args, env=env)
         assert proc.returncode == code, (args, proc.stderr)
         msg = one_error_line(proc)
         for fragment in fragments:

@@ -160,6 +160,7 @@ BATCH_EXIT_CODES = EXIT_CODES.replace(
               help="Run the pairs on the workers of this Dask scheduler (tcp://HOST:8786) instead; needs "
                    "rotorreg[dask], and every worker must see the files at the same paths.")
 @click.option("--resume", is_flag=True, help="Skip pairs whose result is already in the results file.")
+@click.option("--force", is_flag=True, help="Replace a results file that exists and is not empty (without --resume).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False),
               help="Write one Rerun recording of the whole batch: a 'pair' timeline, one step per pair, "
                    "with per-pair metrics plotted.")
@@ -168,7 +169,8 @@ BATCH_EXIT_CODES = EXIT_CODES.replace(
               help="With --rerun: points per layer and pair [default: 50000].")
 @estimation_options
 @click.pass_context
-def batch(ctx, manifest, results, jobs, scheduler, resume, rerun_path, rerun_up, rerun_max_points, **estimation):
+def batch(ctx, manifest, results, jobs, scheduler, resume, force, rerun_path, rerun_up, rerun_max_points,
+          **estimation):
     """Align every pair listed in MANIFEST (CSV with a header, or JSON Lines).
 
     \b
@@ -198,6 +200,7 @@ def batch(ctx, manifest, results, jobs, scheduler, resume, rerun_path, rerun_up,
                 jobs=jobs,
                 scheduler=scheduler,
                 resume=resume,
+                force=force,
                 options=estimation,
                 progress=bar if sys.stderr.isatty() else None,
                 rerun=rerun_path,

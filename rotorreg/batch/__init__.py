@@ -26,6 +26,7 @@ from .results import (
     BatchSummary,
     ResultsWriter,
     Tally,
+    check_pair_outputs,
     check_results_against_pairs,
     check_results_path,
     read_done,
@@ -72,7 +73,7 @@ def _check_recording_path(rrd, manifest, results):
 
 
 def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=None, resume=False, options=None,
-        progress=None, rerun=None, rerun_up=None, rerun_max_points=None) -> BatchSummary:
+        progress=None, rerun=None, rerun_up=None, rerun_max_points=None, force=False) -> BatchSummary:
     """Align every pair of ``manifest``, appending one JSON record per pair to ``results``.
 
     Parameters
@@ -92,6 +93,8 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
         Dask engine: an existing client instead of ``scheduler`` (left open).
     resume : bool
         Keep the records already in ``results`` and run only the pairs without one.
+    force : bool
+        Without ``resume``, replace an existing non-empty ``results`` (otherwise a usage error).
     options : dict, optional
         Keyword arguments of :func:`rotorreg.pipeline.align_files` shared by all pairs (method,
         scale, robust, inlier_threshold, invert, drop_invalid, allow_degenerate).
@@ -129,6 +132,9 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
         _check_recording_path(os.fspath(rerun), manifest, results)
     pairs = read_manifest(manifest)
     check_results_against_pairs(results, pairs)
+    check_pair_outputs(pairs, manifest, results, None if rerun is None else os.fspath(rerun))
+    if not resume and not force and os.path.isfile(results) and os.path.getsize(results) > 0:
+        raise UsageError(f"--output {results}: exists and is not empty; --resume continues it, --force replaces it")
 
     notes = []
     done, dropped = read_done(results) if resume else ({}, False)

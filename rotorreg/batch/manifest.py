@@ -137,6 +137,10 @@ def _is_jsonl(path, text) -> bool:
     return text.lstrip()[:1] == "{"
 
 
+#: A manifest is read whole; this bounds it (about 2 million pairs of long paths).
+MAX_MANIFEST_BYTES = 1 << 30
+
+
 def read_manifest(manifest) -> list[dict]:
     """The pairs of a manifest, in manifest order.
 
@@ -156,16 +160,16 @@ def read_manifest(manifest) -> list[dict]:
     FileError
         The manifest is missing, unreadable or invalid; the message names it and the 1-based line.
     """
+    from ..files import read_bytes
+
     path = os.fspath(manifest)
     if not os.path.exists(path):
         raise FileError(path, "cannot read the manifest: no such file")
     if os.path.isdir(path):
         raise FileError(path, "is a directory, expected a manifest file (CSV with a header, or JSON Lines)")
-    try:
-        with open(path, "rb") as fh:
-            raw = fh.read()
-    except OSError as exc:
-        raise FileError(path, f"cannot read the manifest: {exc.strerror or one_line(exc)}") from exc
+    if not os.path.isfile(path):
+        raise FileError(path, "is not a regular file (a device or FIFO?), expected a manifest file")
+    raw = read_bytes(path, limit=MAX_MANIFEST_BYTES, what="manifest")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from ..errors import FileError, UsageError
 from ..files import _fsync_dir, same_file
-from .manifest import INPUT_FIELDS, PATH_FIELDS, one_line
+from .manifest import INPUT_FIELDS, OUTPUT_FIELDS, PATH_FIELDS, one_line
 
 __all__ = ["BatchSummary", "BatchInterrupted", "ResultsWriter", "Tally", "check_results_path",
            "check_results_against_pairs", "read_done"]
@@ -169,8 +169,84 @@ def check_results_against_pairs(results, pairs):
                                  f"(manifest line {pair['line']}); the results need a file of their own")
 
 
+#: The longest line a results file of ours can have (a record is a few KiB).
+MAX_RECORD_BYTES = 16 << 20
+
+
+def _is_record(line: bytes) -> dict | None:
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    if isinstance(rec, dict) and "id" in rec and rec.get("status") in ("ok", "error"):
+        return rec
+    return None
+
+
+def _lock(fd, path) -> None:
+    """Take an exclusive ``flock`` on ``fd`` or raise :class:`FileError`: another batch holds it."""
+    try:
+        import fcntl
+    except ImportError:             # pragma: no cover - not POSIX
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise FileError(path, "another rotorreg batch is writing these results (the file is locked); "
+                              "wait for it, or give this run its own results file") from None
+    except OSError:                 # a file system without locks: run unlocked
+        pass
+
+
+def _identity(path):
+    """``("real", realpath)`` and, for an existing file, ``("inode", dev, ino)``: what names one file."""
+    keys = [("real", os.path.realpath(path))]
+    try:
+        st = os.stat(path)
+        keys.append(("inode", st.st_dev, st.st_ino))
+    except OSError:
+        pass
+    return keys
+
+
+def check_pair_outputs(pairs, manifest, results, recording=None):
+    """Refuse (``UsageError``), before any pair runs, a manifest whose outputs clash: an output of a pair
+    that is an input of any pair, the manifest, the results file, the batch recording, or another output.
+    Paths are compared with links followed (and by inode for hard links)."""
+    owners = {}
+    for label, path in (("the manifest", manifest), ("the results file", results),
+                        ("the batch recording", recording)):
+        if path is not None:
+            for key in _identity(path):
+                owners.setdefault(key, label)
+    for pair in pairs:
+        for name in INPUT_FIELDS:
+            if pair[name] is not None:
+                for key in _identity(pair[name]):
+                    owners.setdefault(key, f"the {name} input of pair {pair['id']!r} (manifest line {pair['line']})")
+    for pair in pairs:
+        for name in OUTPUT_FIELDS:
+            if pair[name] is None:
+                continue
+            keys = _identity(pair[name])
+            clash = next((owners[k] for k in keys if k in owners), None)
+            if clash is not None:
+                raise UsageError(f"{pair[name]}: the {name} output of pair {pair['id']!r} (manifest line "
+                                 f"{pair['line']}) is {clash}; rotorreg never writes over an input or "
+                                 f"twice to one file")
+            for key in keys:
+                owners[key] = f"the {name} output of pair {pair['id']!r} (manifest line {pair['line']})"
+
+
 def read_done(results):
-    """``({id: status}, dropped_partial_line)`` from an existing results file; truncates a partial last line."""
+    """``({id: status}, dropped_partial_line)`` from an existing results file, to resume it.
+
+    Only a results file of rotorreg is accepted: a regular file whose every complete line is a batch
+    record (JSON with ``id`` and ``status``). A torn last line (an interrupted write) is trimmed only
+    when at least one valid record precedes it; anything else is refused, and the file left as it is.
+    """
+    import stat
+
     try:
         fh = open(results, "rb+")
     except FileNotFoundError:
@@ -179,23 +255,31 @@ def read_done(results):
         raise FileError(results, f"cannot open the results to resume: "
                                            f"{exc.strerror or one_line(exc)}") from exc
     with fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise FileError(results, "is not a regular file; --resume needs the results file of an earlier run")
+        _lock(fh.fileno(), results)     # never trim a line that another run is still writing
         done = {}
         complete = 0            # bytes up to the end of the last complete line
         dropped = False
-        for number, line in enumerate(fh, 1):
+        number = 0
+        while line := fh.readline(MAX_RECORD_BYTES + 1):
+            number += 1
             if not line.endswith(b"\n"):
+                if len(line) > MAX_RECORD_BYTES:
+                    raise FileError(results, f"line {number}: longer than {MAX_RECORD_BYTES} bytes, not a rotorreg "
+                                             f"batch record; run without --resume (and --force) to replace the file")
+                if not done:
+                    raise FileError(results, "not a results file of rotorreg (no complete batch record before "
+                                             "its last line); refusing to resume it")
                 dropped = True  # the trailing partial line of an interrupted write
                 break
             complete += len(line)
             if not line.strip():
                 continue
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                rec = None
-            if not isinstance(rec, dict) or "id" not in rec or rec.get("status") not in ("ok", "error"):
+            rec = _is_record(line)
+            if rec is None:
                 raise FileError(results, f"line {number}: not a rotorreg batch record (JSON with id and "
-                                                   f"status); run without --resume to replace the file")
+                                         f"status); run without --resume (and --force) to replace the file")
             done[str(rec["id"])] = rec["status"]
         if dropped:
             fh.truncate(complete)
@@ -217,19 +301,31 @@ class ResultsWriter:
 
     def __init__(self, path, truncate):
         self.path = path
+        self.fd = None
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | getattr(os, "O_CLOEXEC", 0)
-        if truncate:
-            flags |= os.O_TRUNC
         try:
             self.fd = os.open(path, flags, 0o666)
         except OSError as exc:
             raise FileError(path, f"cannot write the results: "
                                             f"{exc.strerror or one_line(exc)}") from exc
+        self.lock()
+        if truncate:
+            os.ftruncate(self.fd, 0)
         _fsync_dir(os.path.dirname(os.path.abspath(path)))   # the new file's name survives a power cut too
         self.written = 0
         self._syncable = True
         self._pending = 0
         self._last_sync = time.monotonic()
+
+    def lock(self) -> None:
+        """An exclusive lock for the run (released on close and when the process dies): a second batch on
+        the same results file is refused instead of interleaving or truncating the first one's records."""
+        try:
+            _lock(self.fd, self.path)
+        except FileError:
+            os.close(self.fd)
+            self.fd = None
+            raise
 
     def write(self, line: bytes) -> None:
         try:
