@@ -83,7 +83,9 @@ def real_array(name, value, expected: str) -> np.ndarray:
     an :class:`InputError` naming ``name`` and saying ``expected``."""
     try:
         a = np.asarray(value)
-    except (TypeError, ValueError) as exc:      # ragged nested lists and the like
+        if a.dtype == object:               # ragged lists, huge Python integers
+            a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:      # ragged nested lists and the like
         raise InputError(f"expected `{name}` to be {expected}, got {type(value).__name__} ({exc})") from None
     if a.dtype.kind not in "fiu":
         kind = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "objects"}.get(
@@ -209,11 +211,13 @@ class Transform:
     @classmethod
     def from_matrix(cls, matrix, *, atol: float = 1e-6) -> "Transform":
         """Read a ``(4, 4)`` rigid or similarity matrix; raise :class:`InputError` if it is neither."""
-        M = np.asarray(matrix, dtype=np.float64)
+        M = real_array("matrix", matrix, "a 4x4 matrix")
         if M.shape != (4, 4):
             raise InputError(f"expected a 4x4 matrix, got shape {M.shape}")
         if not np.all(np.isfinite(M)):
             raise InputError("expected a finite 4x4 matrix, found NaN or Inf")
+        if np.abs(M).max() > 1e150:     # squares of the entries would overflow in the checks below
+            raise InputError(f"expected a 4x4 matrix with entries below 1e150, got {np.abs(M).max():.3g}")
         if not np.allclose(M[3], [0.0, 0.0, 0.0, 1.0], rtol=0, atol=atol):
             raise InputError(f"expected the last row of the 4x4 matrix to be [0 0 0 1], got {M[3].tolist()}")
         A = M[:3, :3]
@@ -280,9 +284,14 @@ class Transform:
                     d = json.loads(text)
                 except json.JSONDecodeError as exc:
                     raise InputError(f"invalid JSON at line {exc.lineno}: {exc.msg}") from None
+                except ValueError as exc:       # e.g. an integer of more than 4300 digits
+                    raise InputError(f"invalid JSON: {exc}") from None
                 return cls.from_dict(d)
             rows = [line.replace(",", " ").split() for line in text.splitlines()
                     if line.strip() and not line.lstrip().startswith("#")]
+            if len(rows) != 4 or any(len(r) != 4 for r in rows):
+                raise InputError(f"expected 4 lines of 4 numbers, found {len(rows)} line(s) "
+                                 f"of {sorted({len(r) for r in rows})} numbers")
             try:
                 M = np.array([[float(v) for v in r] for r in rows])
             except ValueError:

@@ -375,3 +375,25 @@ def test_load_refuses_devices_fifos_and_huge_files(tmp_path):
     big.write_bytes(b" " * (2 << 20))
     with pytest.raises(FileError, match="more than a transform file can be"):
         Transform.load(big)
+
+
+@pytest.mark.parametrize("text,words", [
+    ('{"matrix": [[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "4x4 matrix"),
+    ('{"matrix": [[1, 0, 0, ' + "9" * 5001 + '], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "invalid JSON"),
+    ('{"matrix": [[true, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "booleans"),
+    ("1e300 0 0 0\n0 1e300 0 0\n0 0 1e300 0\n0 0 0 1\n", "below 1e150"),
+    ("1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n", "4 lines of 4 numbers"),
+])
+def test_bad_transform_files_are_one_line_file_errors(tmp_path, text, words):
+    """Guards `apply` with a ragged matrix or a 5,001-digit integer: internal errors before; found by
+    the fuzzer (tests/fuzz_readers.py)."""
+    import warnings
+
+    from rotorreg import FileError, Transform
+
+    p = tmp_path / ("t.json" if text.startswith("{") else "t.txt")
+    p.write_text(text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(FileError, match=words):
+            Transform.load(p)
