@@ -380,7 +380,8 @@ def test_load_refuses_devices_fifos_and_huge_files(tmp_path):
 @pytest.mark.parametrize("text,words", [
     ('{"matrix": [[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "4x4 matrix"),
     ('{"matrix": [[1, 0, 0, ' + "9" * 5001 + '], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "invalid JSON"),
-    ('{"matrix": [[true, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "booleans"),
+    ('{"matrix": [[true, false, false, false], [false, true, false, false], [false, false, true, false], '
+     '[false, false, false, true]]}', "booleans"),
     ("1e300 0 0 0\n0 1e300 0 0\n0 0 1e300 0\n0 0 0 1\n", "below 1e150"),
     ("1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n", "4 lines of 4 numbers"),
 ])
