@@ -379,3 +379,40 @@ def test_write_pair_point_cloud_and_bad_format(tmp_path):
     with pytest.raises(InputError, match="fmt"):
         write_pair(p, tmp_path, fmt="vtk")
     assert sorted(x.name for x in tmp_path.iterdir()) == ["source.ply", "target.ply", "truth.json"]
+
+
+# --- the command's failures: option names, nothing left behind, nothing replaced -------------------
+
+def _run_cli(*args):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).with_name("rotorreg"))
+    return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, CI="1"))
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--format", "foo"], "--format"), (["--angle", "30", "--axis", "0", "0", "0"], "--axis"),
+    (["-n", "1000000000"], "--points"),
+])
+def test_synth_errors_name_the_option_and_leave_no_folder(tmp_path, args, words):
+    """Guards `synth` messages naming internal parameters (`fmt`, `angle_deg`) and the empty OUTDIR a
+    failed run left behind."""
+    out = tmp_path / "out"
+    proc = _run_cli("synth", out, *args)
+    assert proc.returncode == 2 and words in proc.stderr and "`" not in proc.stderr, proc.stderr
+    assert not out.exists()
+
+
+def test_synth_does_not_replace_an_earlier_pair_without_force(tmp_path):
+    out = tmp_path / "out"
+    assert _run_cli("synth", out, "-n", "50").returncode == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    proc = _run_cli("synth", out, "-n", "60")
+    assert proc.returncode == 2 and "--force" in proc.stderr
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _run_cli("synth", out, "-n", "60", "--force").returncode == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} != before

@@ -236,7 +236,7 @@ def apply(transform, input_path, output, invert):
 @cli.command()
 @click.argument("outdir", type=click.Path(file_okay=False))
 @click.option("--shape", default="torus", show_default=True, help="Shape to sample (see rotorreg_synth.SHAPES).")
-@click.option("-n", "--points", "n", type=click.IntRange(min=1), default=2000, show_default=True,
+@click.option("-n", "--points", "n", type=click.IntRange(min=1, max=50_000_000), default=2000, show_default=True,
               help="Number of points (meshes: about this many vertices).")
 @click.option("--rotation", default="random", show_default=True,
               help="random, identity, half-turn, singular (the paper's failing family) or singular-near.")
@@ -251,13 +251,15 @@ def apply(transform, input_path, output, invert):
 @click.option("--shuffle", is_flag=True, help="Shuffle the target order and write correspondences.txt.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--format", "fmt", default="ply", show_default=True, help="File format of the scans (suffix).")
-def synth(outdir, shape, n, rotation, angle_deg, axis, translation, scale, noise, outliers, shuffle, seed, fmt):
+@click.option("--force", is_flag=True, help="Replace the files of an earlier pair in OUTDIR.")
+def synth(outdir, shape, n, rotation, angle_deg, axis, translation, scale, noise, outliers, shuffle, seed, fmt,
+          force):
     """Write a synthetic scan pair with known ground truth (truth.json) to OUTDIR."""
     from .synth import synth_command
 
     click.echo(synth_command(outdir, shape=shape, n=n, rotation=rotation, angle_deg=angle_deg,
                              axis=axis or None, translation=translation or None, scale=scale, noise=noise,
-                             outliers=outliers, shuffle=shuffle, seed=seed, fmt=fmt))
+                             outliers=outliers, shuffle=shuffle, seed=seed, fmt=fmt, force=force))
 
 
 @cli.command()

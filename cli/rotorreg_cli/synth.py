@@ -7,21 +7,32 @@ from pathlib import Path
 
 import numpy as np
 
-from rotorreg.errors import UsageError
+from rotorreg.errors import FileError, InputError, UsageError
+
+#: The generator's parameter names as the command line spells them, for its messages.
+_OPTION_NAMES = {"`fmt`": "--format", "`angle_deg`": "--angle", "`axis`": "--axis", "`n`": "-n/--points",
+                 "`noise`": "--noise", "`scale`": "--scale", "`translation`": "--translation",
+                 "`outliers`": "--outliers", "`shape`": "--shape", "`rotation`": "--rotation"}
 
 
-def _make_outdir(outdir) -> Path:
+def _check_outdir(outdir) -> Path:
     out = Path(outdir)
     if out.exists() and not out.is_dir():
         raise UsageError(f"OUTDIR {outdir}: exists and is not a folder")
     if not out.parent.is_dir():
         raise UsageError(f"OUTDIR {outdir}: the parent folder {str(out.parent)!r} does not exist")
-    out.mkdir(exist_ok=True)
     return out
 
 
+def _in_option_names(exc: InputError) -> InputError:
+    text = str(exc)
+    for name, option in _OPTION_NAMES.items():
+        text = text.replace(name, option)
+    return UsageError(text) if text != str(exc) else exc
+
+
 def synth_command(outdir, *, shape, n, rotation, angle_deg, axis, translation, scale, noise, outliers,
-                  shuffle, seed, fmt) -> str:
+                  shuffle, seed, fmt, force=False) -> str:
     """Generate one pair, write it with its truth.json, and return the lines to print."""
     import rotorreg_synth
 
@@ -31,11 +42,21 @@ def synth_command(outdir, *, shape, n, rotation, angle_deg, axis, translation, s
         raise UsageError(f"--rotation: expected one of {', '.join(rotorreg_synth.ROTATION_PRESETS)}, got {rotation!r}")
     if (angle_deg is None) != (axis is None):
         raise UsageError("--angle and --axis go together: give both or neither")
-    out = _make_outdir(outdir)
-    pair = rotorreg_synth.make_pair(shape, n=n, rotation=rotation, angle_deg=angle_deg, axis=axis,
-                                    translation=translation, scale=scale, noise=noise, outliers=outliers,
-                                    shuffle=shuffle, seed=seed)
-    paths = rotorreg_synth.write_pair(pair, out, fmt=fmt.lstrip("."))
+    out = _check_outdir(outdir)
+    fmt = fmt.lstrip(".")
+    if fmt not in rotorreg_synth.FORMATS:
+        raise UsageError(f"--format: expected one of {', '.join(rotorreg_synth.FORMATS)}, got {fmt!r}")
+    try:
+        pair = rotorreg_synth.make_pair(shape, n=n, rotation=rotation, angle_deg=angle_deg, axis=axis,
+                                        translation=translation, scale=scale, noise=noise, outliers=outliers,
+                                        shuffle=shuffle, seed=seed)
+        paths = rotorreg_synth.write_pair(pair, out, fmt=fmt, overwrite=force)
+    except FileError as exc:
+        if "exists;" in str(exc):
+            raise UsageError(f"{exc}; use --force to replace them") from None
+        raise
+    except InputError as exc:
+        raise _in_option_names(exc) from None
     lines = [f"wrote a {shape} pair of {len(pair.source)} points to {out}/"]
     lines += [f"  {k:<16}{v}" for k, v in paths.items() if v is not None]
     return "\n".join(lines)
@@ -48,7 +69,8 @@ def demo_command(outdir) -> str:
 
     from .summary import format_summary
 
-    out = _make_outdir(outdir)
+    out = _check_outdir(outdir)
+    out.mkdir(exist_ok=True)
     pair = rotorreg_synth.make_pair("torus", n=5000, rotation="random", noise=1e-3, seed=7)
     paths = rotorreg_synth.write_pair(pair, out, fmt="ply")
     report = align_files(

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -307,26 +307,7 @@ def truth_dict(pair: Pair, paths: dict) -> dict:
     return d
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)                         # mkstemp's 0600 is not wanted here
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def write_pair(pair: Pair, outdir, *, fmt: str = "ply", prefix: str = "") -> dict:
+def write_pair(pair: Pair, outdir, *, fmt: str = "ply", prefix: str = "", overwrite: bool = True) -> dict:
     """Write a pair as ``<prefix>source.<fmt>``, ``<prefix>target.<fmt>``, correspondences and truth.
 
     Parameters
@@ -354,28 +335,41 @@ def write_pair(pair: Pair, outdir, *, fmt: str = "ply", prefix: str = "") -> dic
     fmt = str(fmt).lower().lstrip(".")
     if fmt not in FORMATS:
         raise InputError(f"expected `fmt` to be one of {', '.join(FORMATS)}, got {fmt!r}")
-    try:
-        from rotorreg import io as rio
-    except ImportError as exc:  # pragma: no cover - depends on the checkout
-        raise ImportError(f"write_pair needs rotorreg.io ({exc})") from exc
+    from rotorreg import io as rio
+    from rotorreg.files import OutputGroup
+
     outdir = Path(outdir)
+    paths = {
+        "source": outdir / f"{prefix}source.{fmt}",
+        "target": outdir / f"{prefix}target.{fmt}",
+        "correspondences": None if pair.correspondences is None else outdir / f"{prefix}correspondences.txt",
+        "truth": outdir / f"{prefix}truth.json",
+    }
+    if not overwrite:
+        existing = [str(p) for p in paths.values() if p is not None and os.path.lexists(p)]
+        if existing:
+            raise FileError(existing[0], f"exists; {len(existing)} of the pair's files are there already "
+                                         "(nothing was written)")
+    created = not outdir.exists()
     try:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise FileError(outdir, f"cannot create the output directory ({exc.strerror or exc})") from exc
-    paths = {
-        "source": outdir / f"{prefix}source.{fmt}",
-        "target": outdir / f"{prefix}target.{fmt}",
-        "correspondences": None,
-        "truth": outdir / f"{prefix}truth.json",
-    }
     mesh = fmt in MESH_FORMATS
-    rio.save(paths["source"], pair.source, faces=pair.faces if mesh else None)
-    rio.save(paths["target"], pair.target, faces=pair.target_faces if mesh else None)
-    if pair.correspondences is not None:
-        paths["correspondences"] = outdir / f"{prefix}correspondences.txt"
-        body = "\n".join(f"{int(s)} {int(t)}" for s, t in pair.correspondences)
-        _atomic_write_text(paths["correspondences"], "source_index target_index\n" + body + ("\n" if body else ""))
-    truth = truth_dict(pair, paths)
-    _atomic_write_text(paths["truth"], json.dumps(truth, indent=2, allow_nan=False) + "\n")
+    try:
+        with OutputGroup() as group:        # all files or none
+            rio.save(group.stage(paths["source"]), pair.source, faces=pair.faces if mesh else None)
+            rio.save(group.stage(paths["target"]), pair.target, faces=pair.target_faces if mesh else None)
+            if paths["correspondences"] is not None:
+                body = "\n".join(f"{int(s)} {int(t)}" for s, t in pair.correspondences)
+                group.stage(paths["correspondences"]).write_text(
+                    "source_index target_index\n" + body + ("\n" if body else ""), encoding="utf-8")
+            truth = truth_dict(pair, paths)
+            group.stage(paths["truth"]).write_text(json.dumps(truth, indent=2, allow_nan=False) + "\n",
+                                                   encoding="utf-8")
+    except BaseException:
+        if created:
+            with contextlib.suppress(OSError):
+                outdir.rmdir()          # only if still empty: a failed run leaves no folder of its own behind
+        raise
     return {k: (None if v is None else str(v)) for k, v in paths.items()}
