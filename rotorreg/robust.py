@@ -36,18 +36,22 @@ def _huber(r, c, mu):
 
 
 def _cauchy(r, c, mu):
-    return 1.0 / (1.0 + (r / c) ** 2)
+    import numpy as np
+
+    with np.errstate(over="ignore"):     # (r/c)² = inf: weight 0
+        return 1.0 / (1.0 + (r / c) ** 2)
 
 
 def _tls(r, c, mu):
     """GNC-TLS weights (Yang et al. 2020, eq. 14) at the surrogate parameter ``mu``."""
     import numpy as np
 
-    r2, c2 = r * r, c * c
-    lo, hi = mu / (mu + 1.0) * c2, (mu + 1.0) / mu * c2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mid = c / np.maximum(r, 1e-300) * np.sqrt(mu * (mu + 1.0)) - mu
-    return np.where(r2 <= lo, 1.0, np.where(r2 >= hi, 0.0, np.clip(mid, 0.0, 1.0)))
+    # in units of the threshold, so that no square over- or underflows whatever the data's scale
+    x = r / c
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):   # huge for r ≈ 0: clipped to 1 below
+        x2 = x * x
+        mid = np.sqrt(mu * (mu + 1.0)) / np.maximum(x, 1e-300) - mu
+    return np.where(x2 <= mu / (mu + 1.0), 1.0, np.where(x2 >= (mu + 1.0) / mu, 0.0, np.clip(mid, 0.0, 1.0)))
 
 
 class Kernel(NamedTuple):
@@ -75,8 +79,8 @@ def _irls(fit, w_user, kernel, c, res):
     r = res.residuals
     mu = None
     if spec.gnc:
-        rmax2 = float(np.max(r)) ** 2
-        mu = max(c * c / max(2.0 * rmax2 - c * c, 1e-300), 1e-6) if rmax2 > c * c else 1e12
+        rho = min(float(np.max(r)) / c, 1e150)      # the largest residual in units of the threshold
+        mu = max(1.0 / max(2.0 * rho * rho - 1.0, 1e-300), 1e-6) if rho > 1.0 else 1e12
     w = None
     iterations = 0
     for _ in range(_MAX_ITERATIONS):

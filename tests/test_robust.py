@@ -77,3 +77,16 @@ def test_bad_robust_arguments():
         rotorreg.register(P, Q, robust="tls", inlier_threshold=-1.0)
     with pytest.raises(InputError, match="robust"):
         rotorreg.register(P, Q, inlier_threshold=0.1)
+
+
+@pytest.mark.parametrize("kernel", ["tls", "huber", "cauchy"])
+@pytest.mark.parametrize("scale", [1.0, 1e-200, 1e200])
+def test_noise_free_and_extreme_scales_raise_no_warning(kernel, scale):
+    """Guards the overflow RuntimeWarning every --robust run on noise-free data printed (robust.py)."""
+    import warnings
+
+    P = np.random.default_rng(7).normal(size=(100, 3)) * scale
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = rotorreg.register(P, P + scale, robust=kernel)
+    assert np.abs(res.rotation - np.eye(3)).max() < 1e-12 and res.inliers.mean() > 0.9
