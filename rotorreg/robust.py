@@ -31,7 +31,7 @@ _GNC_FACTOR = 1.4
 def _huber(r, c, mu):
     import numpy as np
 
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", over="ignore"):    # only where r <= c, which the where discards
         return np.where(r <= c, 1.0, c / np.maximum(r, 1e-300))
 
 
