@@ -1150,3 +1150,26 @@ def test_weight_npy_shape(tmp_path):
     with pytest.raises(FileError) as e:
         rio.load_weights(path, 3)
     assert_file_error(e, path, "(3, 2)")
+
+
+def test_a_large_correspondence_file_parses_in_bounded_memory(tmp_path):
+    """Guards amplification: a 5M-pair correspondence text took 2 GiB and 39 s (a Python object per
+    field). 2M pairs now load with peak memory within a small multiple of the arrays they hold
+    (measured in a fresh process), and every row is right."""
+    import subprocess
+    import sys
+
+    n = 2_000_000
+    idx = np.arange(n)
+    path = tmp_path / "pairs.txt"
+    np.savetxt(path, np.c_[idx, idx[::-1], np.ones(n)], fmt=["%d", "%d", "%.1f"], header="source target weight")
+    code = ("import resource, sys, numpy as np; from rotorreg import io; "
+            "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
+            f"s, t, w = io.load_correspondences(sys.argv[1], {n}, {n}); "
+            "ok = (s == np.arange(len(s))).all() and (t == s[::-1]).all() and (w == 1).all(); "
+            "print(len(s), bool(ok), (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
+                         timeout=300).stdout.split()
+    arrays_mib = 3 * n * 8 / 2**20
+    assert out[0] == str(n) and out[1] == "True"
+    assert float(out[2]) < 6 * arrays_mib, f"peak grew by {out[2]} MiB for {arrays_mib:.0f} MiB of arrays"

@@ -33,7 +33,11 @@ def _table_from(p: Path, min_cols: int, max_cols: int, expected: str):
         if arr.ndim != 2 or not min_cols <= arr.shape[1] <= max_cols:
             raise FileError(p, f"expected {expected}, found an array of shape {arr.shape}")
         return arr.astype(np.float64), (lambda i: f"row {i + 1}")
-    rows = _data_rows(p, _text_lines(p, _read_bytes(p), "table"))
+    raw = _read_bytes(p)
+    fast = _fast_table(p, raw, min_cols, max_cols)
+    if fast is not None:
+        return fast
+    rows = _data_rows(p, _text_lines(p, raw, "table"))
     if not rows:
         return np.empty((0, min_cols)), None
     first = rows[0][1]
@@ -44,6 +48,51 @@ def _table_from(p: Path, min_cols: int, max_cols: int, expected: str):
         )
     values, linenos = _parse_rows(p, rows, ncols, True, f"{ncols} columns like the first row")
     return values, (lambda i: f"line {linenos[i]}")
+
+
+def _fast_table(p: Path, raw: bytes, min_cols: int, max_cols: int):
+    """The table at numpy's speed (``numpy.loadtxt``), or ``None`` to take the exact row-by-row path.
+
+    Only for plain ASCII tables of one separator and ``#`` comments; whatever numpy cannot read, or
+    reads differently from the row-by-row rules (a header, ``//`` comments, fields that are not plain
+    numbers), goes the exact way, which also words the messages. Line numbers for a message about a
+    row are found only when one is needed.
+    """
+    if not raw or b"//" in raw or b"\x00" in raw or not raw.isascii():
+        return None
+    head = raw[:4096].split(b"\n")
+    first = next((ln.split(b"#", 1)[0].strip() for ln in head if ln.split(b"#", 1)[0].strip()), None)
+    if first is None:
+        return None
+    delim = _delimiter(first.decode())
+    toks = _split(first.decode(), delim)
+    if not min_cols <= len(toks) <= max_cols or not all(_plain_number(t) for t in toks):
+        return None     # a header line, or something to word a message about
+    import io as _io
+
+    try:
+        values = np.loadtxt(_io.BytesIO(raw), delimiter=delim, comments="#", ndmin=2, dtype=np.float64,
+                            encoding="ascii")
+    except ValueError:
+        return None
+    if values.shape[1] != len(toks):
+        return None
+    lines = None
+
+    def where(i):
+        nonlocal lines
+        if lines is None:
+            lines = [no for no, _ in _data_rows(p, _text_lines(p, raw, "table"))]
+        return f"line {lines[i]}"
+
+    return values, where
+
+
+def _plain_number(token: str) -> bool:
+    """A decimal number as numpy reads it (no digit separators, no words like 'nan' or 'inf')."""
+    t = token.lstrip("+-")
+    starts = t[:1].isdigit() or (t[:1] == "." and t[1:2].isdigit())
+    return starts and "_" not in t and t.isascii()
 
 
 def load_correspondences(path, n_source: int, n_target: int):
