@@ -1173,3 +1173,19 @@ def test_a_large_correspondence_file_parses_in_bounded_memory(tmp_path):
     arrays_mib = 3 * n * 8 / 2**20
     assert out[0] == str(n) and out[1] == "True"
     assert float(out[2]) < 6 * arrays_mib, f"peak grew by {out[2]} MiB for {arrays_mib:.0f} MiB of arrays"
+
+
+def test_a_gltf_whose_buffer_is_a_fifo_is_refused_at_once(tmp_path):
+    """Guards the hang: a .gltf whose buffer URI named a FIFO blocked forever in the loader."""
+    import json
+    import os
+
+    os.mkfifo(tmp_path / "buf.bin")
+    doc = {"asset": {"version": "2.0"}, "buffers": [{"uri": "buf.bin", "byteLength": 36}], "meshes": []}
+    (tmp_path / "m.gltf").write_text(json.dumps(doc))
+    with pytest.raises(FileError, match="not a readable regular file"):
+        rio.load(tmp_path / "m.gltf")
+    doc["buffers"][0]["uri"] = "missing.bin"
+    (tmp_path / "m.gltf").write_text(json.dumps(doc))
+    with pytest.raises(FileError, match="does not exist"):
+        rio.load(tmp_path / "m.gltf")

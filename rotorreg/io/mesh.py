@@ -85,6 +85,37 @@ def _sniff_gltf(p: Path, binary: bool):
         raise FileError(
             p, f"not a glTF file: expected JSON text starting with '{{', found {_preview(head[:12])}"
         )
+    if not binary:
+        _check_gltf_uris(p)
+
+
+def _check_gltf_uris(p: Path) -> None:
+    """Every external file a ``.gltf`` names (buffers, images) must be a regular file beside it: a FIFO or a
+    device there would block or never end the read (data: URIs are embedded and fine)."""
+    import json
+    import os
+    from urllib.parse import unquote
+
+    from ..files import read_bytes
+
+    try:
+        doc = json.loads(read_bytes(p, limit=256 << 20, what="glTF file"))
+    except ValueError as exc:
+        raise FileError(p, f"not a glTF file: invalid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise FileError(p, "not a glTF file: the JSON is not an object")
+    for kind in ("buffers", "images"):
+        for i, item in enumerate(doc.get(kind) or []):
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            ref = p.parent / unquote(uri)
+            if not ref.exists():
+                if kind == "images":
+                    continue    # a texture is not needed for the points
+                raise FileError(p, f"{kind}[{i}] names {uri!r}, which does not exist beside the file")
+            if not ref.is_file() or not os.access(ref, os.R_OK):
+                raise FileError(p, f"{kind}[{i}] names {uri!r}, which is not a readable regular file")
 
 
 def _trimesh_loader(file_type: str):
