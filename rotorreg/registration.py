@@ -638,6 +638,9 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     if robust is not None:
         from .robust import robust_fit
 
+        if P.ndim == 2 and len(P) <= 2 and not allow_degenerate:   # name the input, not what the kernels kept
+            _check_degeneracy(0.0, False, P, w, True, centred=True)
+
         def fit(weights):
             return _register_arrays(P, Q, weights, scale, method)
 

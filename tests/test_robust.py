@@ -90,3 +90,10 @@ def test_noise_free_and_extreme_scales_raise_no_warning(kernel, scale):
         warnings.simplefilter("error")
         res = rotorreg.register(P, P + scale, robust=kernel)
     assert np.abs(res.rotation - np.eye(3)).max() < 1e-12 and res.inliers.mean() > 0.9
+
+
+def test_robust_with_two_pairs_names_two_pairs():
+    """Guards the message: `--robust` with 2 pairs said 'only 1 point pair'."""
+    P = np.eye(3)[:2]
+    with pytest.raises(rotorreg.DegenerateError, match="only 2 point pairs"):
+        rotorreg.register(P, P + 1.0, robust="tls")
