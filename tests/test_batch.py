@@ -675,3 +675,33 @@ def test_a_second_run_on_the_same_results_is_refused_while_the_first_runs(tmp_pa
     assert first.returncode == 0, err
     assert second.returncode == 1 and "locked" in second.stderr, second.stderr
     assert sorted(r["id"] for r in read_results(results)) == sorted(ids)
+
+
+def test_sigterm_to_the_whole_batch_leaves_no_temporary_file_and_resume_finishes(tmp_path):
+    """Guards SIGTERM/SIGHUP in batch (workers too): they left hidden temporary files. The signal goes
+    to the whole process group, as a service manager or `timeout` sends it, while outputs are written."""
+    import signal
+
+    rng = np.random.default_rng(34)
+    rows = []
+    for i in range(150):
+        s, t, _, _ = make_pair(tmp_path, f"g{i}", rng, n=2000)
+        rows.append([f"id{i}", s, t, f"out{i}.ply"])
+    write_csv(tmp_path / "m.csv", ["id", "source", "target", "aligned"], rows)
+    results = tmp_path / "r.jsonl"
+    proc = subprocess.Popen([str(EXE), "batch", str(tmp_path / "m.csv"), "-o", str(results), "-j", "2",
+                             "--robust", "tls"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60
+    while (not results.exists() or results.stat().st_size == 0) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert not [p.name for p in tmp_path.iterdir() if ".tmp" in p.name]
+    done = by_id(read_results(results))
+    assert 0 < len(done) < 150
+    assert all((tmp_path / f"out{k[2:]}.ply").is_file() for k in done)     # every record's output is whole
+    proc = run("batch", tmp_path / "m.csv", "-o", results, "-j", "2", "--robust", "tls", "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert len(by_id(read_results(results))) == 150

@@ -98,12 +98,31 @@ def _watch_parent(parent_pid, ppid):
             os._exit(1)
 
 
+class _Stopped(BaseException):
+    """SIGTERM or SIGHUP in a worker: unwinds the pair in progress (its staged outputs are removed)."""
+
+
+def _stop(signum, frame):
+    raise _Stopped(signum)
+
+
 def _worker_init(parent_pid):
     import signal
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
+    for sig in (signal.SIGTERM, signal.SIGHUP):     # a signal to the whole group: clean up, then go
+        signal.signal(sig, _stop)
     threading.Thread(target=_watch_parent, args=(parent_pid, os.getppid()), daemon=True).start()
+
+
+def _worker_chunk(chunk, options):
+    """:func:`align_chunk` in a pool worker: on SIGTERM/SIGHUP the pair in progress cleans up its
+    temporary files as it unwinds, and the worker exits with 128 + the signal number."""
+    try:
+        return align_chunk(chunk, options)
+    except _Stopped as stop:
+        os._exit(128 + stop.args[0])
 
 
 @contextmanager
@@ -204,7 +223,7 @@ def _run_pool(todo, options, jobs, tally, method):
             while True:
                 while not broken and (nxt := chunks.next(len(inflight), window)) is not None:
                     with _single_threaded_blas():     # workers start lazily, on submit
-                        fut = executor.submit(align_chunk, nxt[0], options)
+                        fut = executor.submit(_worker_chunk, nxt[0], options)
                     inflight[fut] = nxt
                 if not inflight:
                     break
