@@ -168,7 +168,8 @@ class Transform:
         """Map ``(..., N, 3)`` source points into the target frame."""
         P = _as_float_array("points", points, (3,))
         s = np.asarray(self.scale)[..., None, None]
-        return s * (P @ np.swapaxes(self.rotation, -1, -2)) + self.translation[..., None, :]
+        with np.errstate(invalid="ignore", over="ignore"):     # NaN/Inf points stay non-finite, silently
+            return s * (P @ np.swapaxes(self.rotation, -1, -2)) + self.translation[..., None, :]
 
     def inverse(self) -> "Transform":
         """``T_source_target``: maps target coordinates into the source frame."""

@@ -443,3 +443,17 @@ def test_apply_of_a_device_as_transform_is_refused_at_once(pair, tmp_path):
     proc = run("apply", "/dev/zero", pair[0], tmp_path / "o.ply")
     assert proc.returncode == 1 and "/dev/zero: is not a regular file" in proc.stderr
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_values_beyond_float_range_are_reported_without_python_warnings(tmp_path):
+    """Guards warning text on stderr: a PLY float of 1e39 printed numpy's multi-line cast warning, and
+    `apply` of a transform to such a point another one from the matrix product."""
+    ply = tmp_path / "big.ply"
+    ply.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+                   "property float z\nend_header\n1e39 0 0\n0 1 0\n0 0 1\n1 1 1\n")
+    proc = run("align", ply, ply)
+    assert proc.returncode == 1 and "NaN or Inf" in proc.stderr
+    assert "Warning" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    (tmp_path / "m.txt").write_text("0 -1 0 1\n1 0 0 2\n0 0 1 3\n0 0 0 1\n")
+    proc = run("apply", tmp_path / "m.txt", ply, tmp_path / "o.ply")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr

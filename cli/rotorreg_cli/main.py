@@ -274,6 +274,10 @@ def demo(outdir):
     click.echo(demo_command(outdir))
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    click.echo(f"rotorreg: warning: {category.__name__}: {_one_line(message)}", err=True)
+
+
 class _Signalled(BaseException):
     """SIGTERM or SIGHUP, raised in the main thread so that every output in progress is cleaned up."""
 
@@ -296,6 +300,10 @@ def main(argv=None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
+    if not debug:   # a library's Python warning, should one slip through, is one line like ours, not a block
+        import warnings
+
+        warnings.showwarning = _one_line_warning
     for sig in (signal.SIGTERM, signal.SIGHUP):
         if signal.getsignal(sig) in (signal.SIG_DFL, None):
             signal.signal(sig, _raise_signalled)

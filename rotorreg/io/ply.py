@@ -120,13 +120,16 @@ def _load_ply(p: Path):
         raise FileError(p, f"not a PLY file: expected the magic line 'ply', found {_preview(head)}")
     triangles = {"face": {name: 3 for name in _FACE_LISTS}}
     try:
-        try:
-            # fast path: memory-map faces assuming triangles; plyfile checks every list length
-            data = plyfile.PlyData.read(str(p), known_list_len=triangles)
-        except plyfile.PlyElementParseError as exc:
-            if "unexpected list length" not in str(exc):
-                raise
-            data = plyfile.PlyData.read(str(p))
+        # an ASCII value beyond its type's range (1e39 for a float) becomes inf, which the callers report
+        # as a non-finite point; numpy's cast warning is not the user's to read
+        with np.errstate(over="ignore", invalid="ignore"):
+            try:
+                # fast path: memory-map faces assuming triangles; plyfile checks every list length
+                data = plyfile.PlyData.read(str(p), known_list_len=triangles)
+            except plyfile.PlyElementParseError as exc:
+                if "unexpected list length" not in str(exc):
+                    raise
+                data = plyfile.PlyData.read(str(p))
     except plyfile.PlyHeaderParseError as exc:
         raise FileError(p, f"bad PLY header: {_one_line(exc)}") from exc
     except plyfile.PlyElementParseError as exc:
