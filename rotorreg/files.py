@@ -88,7 +88,10 @@ def resolve_output(path) -> Path:
     the file it names), so that a link is written through and never replaced. ``-`` stays ``-``."""
     if os.fspath(path) == STDOUT:
         return Path(STDOUT)
-    return Path(os.path.realpath(os.fspath(path)))
+    try:
+        return Path(os.path.realpath(os.fspath(path), strict=False))
+    except OSError as exc:      # pragma: no cover - realpath is not strict; kept for odd file systems
+        raise FileError(path, f"cannot resolve the path: {one_line(exc)}") from exc
 
 
 def is_regular_destination(real: Path) -> bool:
@@ -99,6 +102,8 @@ def is_regular_destination(real: Path) -> bool:
         st = os.stat(real)
     except FileNotFoundError:
         return True
+    except OSError as exc:      # a loop of symbolic links, a path through a file...
+        raise FileError(real, f"cannot write: {one_line(exc)}") from exc
     return stat.S_ISREG(st.st_mode)
 
 
@@ -111,6 +116,12 @@ def check_output(path, what: str | None = None) -> None:
     real = resolve_output(path)
     if str(real) == STDOUT:
         return
+    try:
+        os.stat(real)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:      # ELOOP (a loop of links), ENOTDIR (a path through a file), ...
+        raise FileError(label, f"cannot write: {exc.strerror or one_line(exc)}") from exc
     if len(real.name.encode()) > _NAME_MAX:
         raise FileError(label, f"the file name is longer than {_NAME_MAX} bytes")
     if real.is_dir():

@@ -222,3 +222,14 @@ def test_sigterm_and_sighup_clean_up_like_ctrl_c(tmp_path, sig):
     assert not _leftovers(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "b.npy"]
     assert (_digest(a), _digest(b)) == sums
+
+
+def test_a_symlink_loop_or_a_path_through_a_file_is_a_usage_error(pair, tmp_path):
+    """Guards the 'internal error: OSError: Too many levels of symbolic links' of a looping output."""
+    loop = tmp_path / "loop.json"
+    loop.symlink_to(loop)
+    proc = run("align", *pair, "-o", loop)
+    assert proc.returncode == 2 and "Too many levels of symbolic links" in proc.stderr
+    assert "internal error" not in proc.stderr
+    proc = run("align", *pair, "-o", pair[0] / "x.json")
+    assert proc.returncode == 2 and "Not a directory" in proc.stderr
