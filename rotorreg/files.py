@@ -116,14 +116,14 @@ def check_output(path, what: str | None = None) -> None:
     real = resolve_output(path)
     if str(real) == STDOUT:
         return
+    if len(real.name.encode()) > _NAME_MAX:
+        raise FileError(label, f"the file name is longer than {_NAME_MAX} bytes")
     try:
         os.stat(real)
     except FileNotFoundError:
         pass
     except OSError as exc:      # ELOOP (a loop of links), ENOTDIR (a path through a file), ...
         raise FileError(label, f"cannot write: {exc.strerror or one_line(exc)}") from exc
-    if len(real.name.encode()) > _NAME_MAX:
-        raise FileError(label, f"the file name is longer than {_NAME_MAX} bytes")
     if real.is_dir():
         raise FileError(label, "is a directory, expected a file path")
     if not is_regular_destination(real):
