@@ -6,6 +6,7 @@ Load both files → pair the points (by index or a correspondence file) → chec
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,9 +59,10 @@ def check_outputs(inputs: dict, outputs: dict) -> None:
             raise UsageError(f"{opt} and {seen[real]} both name {path}; give each output its own file")
         seen[real] = opt
     aligned = outputs.get("--aligned")
-    if aligned is not None and Path(aligned).suffix.lower() not in io.SAVE_SUFFIXES:
+    source_suffix = Path(inputs["SOURCE"]).suffix.lower() if inputs.get("SOURCE") is not None else None
+    if aligned is not None and Path(aligned).suffix.lower() not in (*io.SAVE_SUFFIXES, source_suffix):
         raise UsageError(f"--aligned {aligned}: unsupported format {Path(aligned).suffix!r}, "
-                         f"expected one of {', '.join(io.SAVE_SUFFIXES)}")
+                         f"expected the source's own or one of {', '.join(io.SAVE_SUFFIXES)}")
     rrd = outputs.get("--rerun")
     if rrd is not None and Path(rrd).suffix.lower() != ".rrd":
         raise UsageError(f"--rerun {rrd}: expected a .rrd file name, got suffix {Path(rrd).suffix!r}")
@@ -72,17 +74,101 @@ def _nonfinite_rows(a: np.ndarray) -> np.ndarray:
     return ~np.isfinite(a).all(axis=1)
 
 
+def associate(ref_stamps, est_stamps, max_diff: float = 0.01, offset: float = 0.0):
+    """Pair two trajectories' poses by timestamp as evo does (``evo.core.sync.associate_trajectories``).
+
+    The trajectory with fewer poses is matched against the other: each of its stamps takes the closest
+    stamp of the other (``offset`` added to the estimate's stamps) if within ``max_diff``.
+
+    Parameters
+    ----------
+    ref_stamps : (m,) float
+        The reference's (target's) timestamps, seconds.
+    est_stamps : (n,) float
+        The estimate's (source's) timestamps.
+
+    Returns
+    -------
+    est_index, ref_index : (k,) int64
+        Matched pose indices, in the order of the shorter trajectory.
+    """
+    ref = np.asarray(ref_stamps, dtype=np.float64)
+    est = np.asarray(est_stamps, dtype=np.float64)
+    est_longer = len(est) > len(ref)
+    short, long_ = (ref, est) if est_longer else (est, ref)
+    i_short, i_long = _matching_time_indices(short, long_, max_diff, offset if est_longer else -offset)
+    return (i_long, i_short) if est_longer else (i_short, i_long)
+
+
+def _matching_time_indices(stamps_1, stamps_2, max_diff, offset_2):
+    """``evo.core.sync.matching_time_indices``, vectorised: the same comparisons in the same order."""
+    stamps_2 = stamps_2 + offset_2
+    if not np.all(np.diff(stamps_2) >= 0):      # unsorted: the closest stamp by linear search
+        diffs = np.abs(stamps_2[None, :] - stamps_1[:, None]) if len(stamps_1) * len(stamps_2) < 4e7 else None
+        if diffs is None:
+            best = np.array([int(np.argmin(np.abs(stamps_2 - s))) for s in stamps_1], dtype=np.int64)
+            d = np.abs(stamps_2[best] - stamps_1)
+        else:
+            best = np.argmin(diffs, axis=1)
+            d = diffs[np.arange(len(stamps_1)), best]
+        keep = np.flatnonzero(d <= max_diff)
+        return keep, best[keep]
+    inside = ~((stamps_1 < stamps_2[0] - max_diff) | (stamps_1 > stamps_2[-1] + max_diff))
+    idx = np.minimum(np.searchsorted(stamps_2, stamps_1, side="right"), len(stamps_2) - 1)
+    diff_ub = stamps_2[idx] - stamps_1
+    diff_lb = np.where(idx > 0, stamps_1 - stamps_2[np.maximum(idx - 1, 0)], np.inf)
+    upper = (diff_ub <= max_diff) & (diff_ub < diff_lb)
+    lower = ~upper & (diff_lb <= max_diff) & (diff_lb <= diff_ub)
+    keep = np.flatnonzero(inside & (upper | lower))
+    best = np.where(upper, idx, idx - 1)[keep]
+    return keep, best.astype(np.int64)
+
+
+def error_statistics(e) -> dict:
+    """evo's statistics of errors ``e`` (k,): ``rmse, mean, median, std, min, max, sse`` (as ``get_all_statistics``).
+
+    ``std`` is the population standard deviation (``numpy.std``), ``sse`` the sum of squares.
+    """
+    e = np.asarray(e, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        sq = e * e
+        return {"rmse": math.sqrt(float(np.mean(sq))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+                "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "sse": float(np.sum(sq))}
+
+
+def rotation_errors_deg(R_target, R_source, R) -> np.ndarray:
+    """Angles (degrees) of ``R_target_i^T · R · R_source_i``: the rotational APE of the aligned poses, as evo's
+    ``APE(PoseRelation.rotation_angle_deg)`` (the angle of ``inv(ref_i) · est_i``)."""
+    from .io.trajectory import matrices_to_quaternions
+
+    E = np.einsum("nji,jk,nkl->nil", R_target, R, R_source)
+    q = matrices_to_quaternions(E)
+    return np.degrees(2 * np.arctan2(np.linalg.norm(q[:, 1:], axis=1), np.abs(q[:, 0])))
+
+
 def pair_points(src: io.Geometry, tgt: io.Geometry, *, correspondences=None, weights=None,
-                drop_invalid=False):
+                drop_invalid=False, t_max_diff: float = 0.01, t_offset: float = 0.0):
     """Corresponding ``(P, Q, w, info)`` from two loaded geometries.
 
-    Points pair by index unless a correspondence file is given. Pairs with NaN/Inf coordinates are an
+    Points pair by index unless a correspondence file is given; two trajectories with timestamps pair by
+    timestamp (:func:`associate`, ``t_max_diff`` and ``t_offset`` in seconds, added to the source's).
+    Pairs with NaN/Inf coordinates are an
     error naming the file, the first bad index and how many, or are dropped with ``drop_invalid``.
     ``info`` says what was done (``pairs``, ``dropped``, ``identity`` pairing).
     """
     ns, nt = len(src.points), len(tgt.points)
     w = None
-    if correspondences is not None:
+    if correspondences is None and src.trajectory is not None and tgt.trajectory is not None \
+            and src.trajectory.timestamps is not None and tgt.trajectory.timestamps is not None:
+        si, ti = associate(tgt.trajectory.timestamps, src.trajectory.timestamps, t_max_diff, t_offset)
+        if len(si) == 0:
+            raise InputError(f"{src.path} and {tgt.path}: no timestamps match within --t-max-diff {t_max_diff:g} s "
+                             f"(--t-offset {t_offset:g} s); source {src.trajectory.timestamps[0]:.17g}.."
+                             f"{src.trajectory.timestamps[-1]:.17g}, target {tgt.trajectory.timestamps[0]:.17g}.."
+                             f"{tgt.trajectory.timestamps[-1]:.17g}")
+        P, Q = src.points[si], tgt.points[ti]
+        identity = False
+    elif correspondences is not None:
         si, ti, w = io.load_correspondences(correspondences, ns, nt)
         P, Q = src.points[si], tgt.points[ti]
         identity = False
@@ -141,8 +227,14 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
                 weights: PathLike | None = None, scale: bool = False, method: str = "rotor", invert: bool = False,
                 drop_invalid: bool = False, allow_degenerate: bool = False, robust: str | None = None,
                 inlier_threshold: float | None = None, rerun_up: str | None = None,
-                rerun_max_points: int | None = None) -> AlignReport:
+                rerun_max_points: int | None = None, format: str | None = None, t_max_diff: float = 0.01,
+                t_offset: float = 0.0, precision: str | None = None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
+
+    ``format`` reads both inputs as that format (:data:`rotorreg.io.FORMATS`) whatever their suffix.
+    Two trajectories pair by timestamp (``t_max_diff``, ``t_offset`` in seconds, as evo's ``--t_max_diff``
+    and ``--t_offset``); their report adds the rotational error of the aligned poses (``metrics.rotation_deg``).
+    ``precision`` (``"float32"``, ``"float64"``) is the coordinate type of ``aligned``; by default the source's.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
     on any error no output is created and existing files are untouched.
@@ -156,10 +248,11 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     if inlier_threshold is not None and robust is None:
         raise UsageError("--inlier-threshold needs --robust (huber, cauchy or tls)")
 
-    src = io.load(source)
-    tgt = io.load(target)
+    _check_precision(precision)
+    src = io.load(source, format)
+    tgt = io.load(target, format)
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
-                                drop_invalid=drop_invalid)
+                                drop_invalid=drop_invalid, t_max_diff=t_max_diff, t_offset=t_offset)
     try:
         res = register(P, Q, w, scale=scale, method=method, allow_degenerate=allow_degenerate,
                                 robust=robust, inlier_threshold=inlier_threshold)
@@ -186,6 +279,13 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     data["direction"] = "T_source_target (maps target into source)" if invert else \
         "T_target_source (maps source into target)"
     data["metrics"]["dropped"] = info["dropped"]
+    if src.trajectory is not None and tgt.trajectory is not None:
+        si, ti = (np.arange(len(P)) if v is None else v for v in (info["source_index"], info["target_index"]))
+        errors = rotation_errors_deg(tgt.trajectory.rotations[ti], src.trajectory.rotations[si], res.rotation)
+        data["metrics"]["rotation_deg"] = error_statistics(errors)
+        data["trajectory"] = {"source_format": src.format, "target_format": tgt.format, "pairs": int(len(P)),
+                              "source_poses": int(len(src.points)), "target_poses": int(len(tgt.points)),
+                              "t_max_diff": t_max_diff, "t_offset": t_offset}
     data["source"] = {"path": str(source), "points": int(len(src.points)), "format": src.format}
     data["target"] = {"path": str(target), "points": int(len(tgt.points)), "format": tgt.format}
     data["correspondences"] = None if correspondences is None else str(correspondences)
@@ -194,12 +294,18 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
 
     report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
-                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
+                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points,
+                  precision=precision)
     return report
 
 
+def _check_precision(precision) -> None:
+    if precision not in (None, "float32", "float64"):
+        raise UsageError(f"--precision {precision}: expected float32 or float64")
+
+
 def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, rerun, inliers_out=None,
-                  rerun_up=None, rerun_max_points=None) -> None:
+                  rerun_up=None, rerun_max_points=None, precision=None) -> None:
     """Write all outputs or none (:class:`rotorreg.files.OutputGroup`): each is staged first and committed
     only when all were written; the JSON (``output``) is renamed last, as the marker of a complete run."""
     import json
@@ -209,7 +315,10 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if matrix_out is not None:
             _write_matrix(group.stage(matrix_out), report.transform.matrix)
         if aligned is not None:
-            io.save(group.stage(aligned), res.apply(src.points), src.faces)
+            note = io.write_moved(group.stage(aligned), src, res.matrix, Path(aligned).suffix.lower(),
+                                  precision=precision)
+            if note:
+                report.warnings.append(f"--aligned {aligned}: {note}")
         if inliers_out is not None:
             with open(group.stage(inliers_out), "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
@@ -237,17 +346,29 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
     report.written = [p for p in (output, matrix_out, aligned, rerun, inliers_out) if p is not None]
 
 
-def apply_file(transform: PathLike, input_path: PathLike, output: PathLike, *, invert: bool = False) -> str:
-    """``rotorreg apply``: map a geometry file by a saved transform; returns the line to print."""
+def apply_file(transform: PathLike, input_path: PathLike, output: PathLike, *, invert: bool = False,
+               format: str | None = None, precision: str | None = None) -> str:
+    """``rotorreg apply``: write ``input_path`` moved by a saved transform; returns the line(s) to print.
+
+    In the input's own format the output is the input file moved (every attribute and element kept, normals
+    rotated: :func:`rotorreg.io.write_moved`); in another format, coordinates and faces only (said in the
+    returned text).
+    """
     check_outputs({"TRANSFORM": transform, "INPUT": input_path}, {"OUTPUT": output})
-    if Path(output).suffix.lower() not in io.SAVE_SUFFIXES:
+    _check_precision(precision)
+    suffix = Path(output).suffix.lower()
+    same = suffix == Path(input_path).suffix.lower()
+    if not same and suffix not in io.SAVE_SUFFIXES:
         raise UsageError(f"OUTPUT {output}: unsupported format {Path(output).suffix!r}, "
-                         f"expected one of {', '.join(io.SAVE_SUFFIXES)}")
+                         f"expected the input's own or one of {', '.join(io.SAVE_SUFFIXES)}")
     T = Transform.load(transform)
     if invert:
         T = T.inverse()
-    geom = io.load(input_path)
-    io.save(output, T.apply(geom.points), geom.faces)
-    kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
+    geom = io.load(input_path, format)
+    with OutputGroup() as group:
+        note = io.write_moved(group.stage(output), geom, T.matrix, suffix, precision=precision)
+    kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else (
+        f"{geom.format} trajectory" if geom.trajectory is not None else "point cloud")
     inverse = "the inverse of " if invert else ""
-    return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {inverse}{transform}"
+    line = f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {inverse}{transform}"
+    return line if note is None else f"{line}\nwarning: {note}"

@@ -570,12 +570,18 @@ class Registration(Transform):
         r = self.residuals
         d["centroid_source"] = np.asarray(self.centroid_source).tolist()
         d["centroid_target"] = np.asarray(self.centroid_target).tolist()
+        with np.errstate(over="ignore"):
+            sse = float(np.sum(r * r))
         d["metrics"] = {
             "n": int(self.n),
             "rmse_before": self.rmse_before,
             "rmse": self.rmse,
-            "max": float(r.max()),
+            "mean": float(np.mean(r)),
             "median": _median(r),
+            "std": float(np.std(r)),
+            "min": float(r.min()),
+            "max": float(r.max()),
+            "sse": sse if math.isfinite(sse) else None,
         }
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),

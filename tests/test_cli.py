@@ -126,13 +126,16 @@ def test_align_bunny_all_outputs(tmp_path):
     lines = mat.read_text().splitlines()
     assert len(lines) == 4 and all(len(line.split()) == 4 for line in lines)
     assert np.array_equal(np.loadtxt(mat), M)
-    # --aligned: every vertex in order, faces kept, float64
+    # --aligned: the source moved: every vertex in order, faces and other properties kept, float32 as the source
     from plyfile import PlyData
 
     ply = PlyData.read(str(aligned))
-    assert ply["vertex"]["x"].dtype == np.float64
+    source_ply = PlyData.read(str(src_path))
+    assert ply["vertex"]["x"].dtype == np.float32
+    for name in ("confidence", "intensity"):
+        assert np.array_equal(ply["vertex"][name], source_ply["vertex"][name])
     al = io.load(aligned)
-    assert np.abs(al.points - tgt).max() < 1e-12
+    assert np.abs(al.points - tgt).max() <= 2.0**-23 * np.abs(tgt).max()
     assert np.array_equal(al.faces, src.faces)
     # --rerun: a valid recording
     ver = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True,

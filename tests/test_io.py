@@ -266,7 +266,7 @@ def test_import_is_cheap():
 def test_supported_suffixes():
     assert set(rio.SUPPORTED_SUFFIXES) == {
         ".ply", ".obj", ".off", ".stl", ".glb", ".gltf", ".pcd", ".xyz", ".xyzn", ".xyzrgb",
-        ".pts", ".txt", ".csv", ".npy",
+        ".pts", ".txt", ".csv", ".npy", ".tum",
     }  # fmt: skip
     assert all(s == s.lower() and s.startswith(".") for s in rio.SUPPORTED_SUFFIXES)
     assert set(rio.SAVE_SUFFIXES) <= set(rio.SUPPORTED_SUFFIXES)
@@ -286,7 +286,7 @@ def test_suffix_table_merges_every_format_module():
                 claims.setdefault(suffix, []).append(function)
         assert {s: len(f) for s, f in claims.items()} == dict.fromkeys(claims, 1), table
         assert {s: f[0] for s, f in claims.items()} == merged, f"a module's {table} is not merged"
-        assert suffixes == tuple(merged)
+        assert suffixes == tuple(s for s in merged if s)   # "" (no suffix) is read, not listed
 
 
 def test_merge_refuses_a_suffix_claimed_twice():
@@ -608,7 +608,7 @@ def test_binary_copies_of_ascii_meshes(tmp_path, name):
 
 def test_text_variants(tmp_path):
     cases = {
-        "a.csv": "x,y,z,r\n1, 2, 3, 9\n4,5,6,9,\n",
+        "a.csv": "x,y,z\n1, 2, 3\n4,5,6,\n",
         "b.txt": "# comment\n\n1 2 3  # inline\n\t4\t5\t6\n",
         "c.xyzn": "//X Y Z Nx Ny Nz\n1 2 3 0 0 1\n4 5 6 0 0 1\n",
         "d.xyzrgb": "1;2;3;255;0;0\n4;5;6;0;255;0\n",
@@ -756,7 +756,7 @@ def test_garbage_bytes(tmp_path, suffix):
 
 def test_library_errors_are_wrapped(tmp_path):
     path = tmp_path / "bad.glb"
-    path.write_bytes(b"glTF" + b"\x02\x00\x00\x00" + b"\xff" * 40)
+    path.write_bytes(b"glTF" + b"\x02\x00\x00\x00" + b"\x30\x00\x00\x00" + b"\x1c\x00\x00\x00JSON" + b"\xff" * 28)
     with pytest.raises(FileError) as e:
         rio.load(path)
     assert_file_error(e, path, "cannot read as .glb")
@@ -874,10 +874,11 @@ def test_pcd_errors(tmp_path):
 
 def test_missing_library_raises_dependency_error(tmp_path, monkeypatch):
     path = tmp_path / "c.pcd"
-    rio.save(path, np.zeros((2, 3)))
+    (tmp_path / "c.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\n"
+                                     b"HEIGHT 1\nPOINTS 2\nDATA binary\n" + bytes(24))
     (tmp_path / "c.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
-    (tmp_path / "c.off").write_text("OFF\n0 0 0\n")
-    for module, target in [("pypcd4", path), ("plyfile", tmp_path / "c.ply"), ("trimesh", tmp_path / "c.off")]:
+    (tmp_path / "c.stl").write_text("solid c\nendsolid c\n")
+    for module, target in [("pypcd4", path), ("plyfile", tmp_path / "c.ply"), ("trimesh", tmp_path / "c.stl")]:
         monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
         with pytest.raises(DependencyError, match=f"pip install {module}"):
             rio.load(target)
@@ -938,7 +939,7 @@ def test_saved_headers(tmp_path):
     assert "element face 25\nproperty list uchar int vertex_indices" in head
     rio.save(tmp_path / "a.pcd", PTS)
     head = (tmp_path / "a.pcd").read_bytes()[:300].decode(errors="replace")
-    for line in ["FIELDS x y z", "SIZE 8 8 8", "TYPE F F F", "WIDTH 40", "POINTS 40", "DATA binary\n"]:
+    for line in ["FIELDS x y z", "SIZE 8 8 8", "TYPE F F F", "WIDTH 40", "POINTS 40", "DATA ascii\n"]:
         assert line in head
     rio.save(tmp_path / "a.csv", PTS[:2])
     assert (tmp_path / "a.csv").read_text().splitlines()[1] == ",".join("%.17g" % v for v in PTS[1])

@@ -76,9 +76,21 @@ ESTIMATION_OPTIONS = [
     (("--inlier-threshold",), dict(type=click.FloatRange(min=0, min_open=True), callback=_finite,
                                    help="Residual above which a pair is an outlier, in the data's units "
                                         "(default: estimated).")),
+    (("--format", "file_format"), dict(metavar="FORMAT",
+                                       help="Read both inputs as this format whatever their suffix: ply, obj, pcd, "
+                                            "xyz (x y z then any columns), tum, kitti, euroc, ... [default: by "
+                                            "suffix; .txt/.csv/no suffix by shape]")),
+    (("--t-max-diff",), dict(type=click.FloatRange(min=0), default=0.01, show_default=True, callback=_finite,
+                             help="Trajectories: the largest timestamp difference (s) of an associated pair, "
+                                  "as evo's --t_max_diff.")),
+    (("--t-offset",), dict(type=float, default=0.0, show_default=True, callback=_finite,
+                           help="Trajectories: seconds added to the source's timestamps before association.")),
+    (("--precision",), dict(type=click.Choice(["float32", "float64"]),
+                            help="Coordinate type of --aligned [default: the source's].")),
 ]
 #: The keyword names of those options, as rotorreg.align_files takes them.
-ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold")
+ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold",
+                   "file_format", "t_max_diff", "t_offset", "precision")
 
 
 def estimation_options(fn):
@@ -122,6 +134,7 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, reru
 
     from .summary import format_summary
 
+    estimation["format"] = estimation.pop("file_format")
     report = align_files(
         source,
         target,
@@ -182,6 +195,7 @@ def batch(ctx, manifest, results, jobs, scheduler, resume, **estimation):
         # distributed logs to stderr unless the root logger has a handler; errors reach us as exceptions
         logging.getLogger().addHandler(logging.NullHandler())
         logging.captureWarnings(True)
+    estimation["format"] = estimation.pop("file_format")
     bar = ProgressBar()
     try:
         with interrupt_notice(bar):
@@ -211,14 +225,18 @@ def batch(ctx, manifest, results, jobs, scheduler, resume, **estimation):
 @click.argument("input_path", metavar="INPUT", type=INPUT_PATH)
 @click.argument("output", type=click.Path(dir_okay=False))
 @click.option("--invert", is_flag=True, help="Apply the inverse transform.")
-def apply(transform, input_path, output, invert):
-    """Apply a saved TRANSFORM (rotorreg JSON or a 4x4 text matrix) to the mesh or point cloud INPUT.
+@click.option("--format", "file_format", metavar="FORMAT", help="Read INPUT as this format (as align's --format).")
+@click.option("--precision", type=click.Choice(["float32", "float64"]),
+              help="Coordinate type of OUTPUT [default: the input's].")
+def apply(transform, input_path, output, invert, file_format, precision):
+    """Apply a saved TRANSFORM (rotorreg JSON or a 4x4 text matrix) to the mesh, point cloud or trajectory INPUT.
 
-    Writes OUTPUT (format by extension) with the same point order and faces, atomically.
+    OUTPUT in INPUT's own format is INPUT moved: every attribute, element, comment and face kept, normals
+    rotated, the same point order; in another format, coordinates and faces only. Written atomically.
     """
     from rotorreg.pipeline import apply_file
 
-    click.echo(apply_file(transform, input_path, output, invert=invert))
+    click.echo(apply_file(transform, input_path, output, invert=invert, format=file_format, precision=precision))
 
 
 @cli.command()

@@ -72,20 +72,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FileError, InputError, RotorregError
+from ..errors import FileError, InputError, RotorregError, UsageError
 from ..files import atomic_output
 from ..files import check_readable as _check_readable
 from ..files import one_line as _one_line
-from . import mesh, obj, pcd, ply, text
-from ._common import _check_faces, _check_points
+from . import mesh, obj, pcd, ply, text, trajectory
+from ._common import Move, _check_faces, _check_points
 from .pairs import load_correspondences, load_weights
 
 __all__ = [
     "Geometry",
     "SUPPORTED_SUFFIXES",
     "SAVE_SUFFIXES",
+    "FORMATS",
+    "Move",
     "load",
     "save",
+    "write_moved",
     "load_correspondences",
     "load_weights",
 ]
@@ -111,7 +114,10 @@ class Geometry:
         The path the geometry was loaded from.
     format : str
         The format, from the suffix without the dot: ``"ply"``, ``"obj"``, ``"pcd"``, ``"xyz"``,
-        ``"npy"``...
+        ``"npy"``, ``"text"`` (no suffix)..., or the trajectory format (``"tum"``, ``"kitti"``,
+        ``"euroc"``), or the ``--format`` given.
+    trajectory : Trajectory or None
+        For a trajectory file, its timestamps and orientations (``points`` are its positions).
 
     Notes
     -----
@@ -122,6 +128,7 @@ class Geometry:
     faces: np.ndarray | None
     path: str
     format: str
+    trajectory: trajectory.Trajectory | None = None
 
     def __post_init__(self):
         pts = np.ascontiguousarray(self.points, dtype=np.float64)
@@ -152,7 +159,7 @@ def _merge(modules, table: str) -> dict:
     """
     merged = {}
     for module in modules:
-        for suffix, function in getattr(module, table).items():
+        for suffix, function in getattr(module, table, {}).items():
             if suffix in merged:
                 raise RuntimeError(f"{module.__name__}.{table} claims {suffix!r}, which an earlier module claims")
             merged[suffix] = function
@@ -160,20 +167,33 @@ def _merge(modules, table: str) -> dict:
 
 
 # two module orders: they keep SUPPORTED_SUFFIXES and SAVE_SUFFIXES in their former order (error messages list them)
-_LOADERS = _merge((ply, obj, mesh, pcd, text), "LOADERS")
-_SAVERS = _merge((ply, text, obj, mesh, pcd), "SAVERS")
+_LOADERS = _merge((ply, obj, mesh, pcd, text, trajectory), "LOADERS")
+_SAVERS = _merge((ply, text, obj, mesh, pcd, trajectory), "SAVERS")
+# "write the source moved", by format name: mover(source path, temporary output path, Move) writes the
+# source file with its coordinates moved and directions rotated, every other attribute and element kept
+_MOVERS = _merge((ply, obj, mesh, pcd, text, trajectory), "MOVERS")
+_FORMAT_LOADERS = {**{s[1:]: f for s, f in _LOADERS.items() if s}, "text": _LOADERS[""]}
+for _module in (text, trajectory):
+    _FORMAT_LOADERS.update(_module.FORMAT_LOADERS)
+
+#: Names ``--format`` accepts (the format of the file whatever its suffix).
+FORMATS: tuple[str, ...] = tuple(sorted(_FORMAT_LOADERS))
 
 #: Suffixes :func:`load` reads (lower case, with the dot); matching ignores case.
-SUPPORTED_SUFFIXES: tuple[str, ...] = tuple(_LOADERS)
+SUPPORTED_SUFFIXES: tuple[str, ...] = tuple(s for s in _LOADERS if s)
 
 
-def load(path) -> Geometry:
+def load(path, format: str | None = None) -> Geometry:
     """Load the points (and triangles, for a mesh) of a file, in file order.
 
     Parameters
     ----------
     path : str or os.PathLike
-        A file whose suffix is one of :data:`SUPPORTED_SUFFIXES` (case ignored).
+        A file whose suffix is one of :data:`SUPPORTED_SUFFIXES` (case ignored), or none (a text
+        table: points or a trajectory, by its shape).
+    format : str, optional
+        One of :data:`FORMATS`: read the file as that format whatever its suffix (``"xyz"``: the
+        first three columns of a text table; ``"tum"``, ``"kitti"``, ``"euroc"``: a trajectory).
 
     Returns
     -------
@@ -196,17 +216,23 @@ def load(path) -> Geometry:
     if p.is_dir():
         raise FileError(p, "is a directory, expected a file")
     suffix = p.suffix.lower()
-    loader = _LOADERS.get(suffix)
+    if format is not None:
+        loader = _FORMAT_LOADERS.get(format)
+        if loader is None:
+            raise UsageError(f"--format {format}: unknown format; expected one of {', '.join(FORMATS)}")
+        fmt = format
+    else:
+        loader = _LOADERS.get(suffix)
+        fmt = suffix[1:] or "text"
     if loader is None:
         raise FileError(
             p,
-            f"unsupported file type {suffix or '(no suffix)'!r}; supported: "
-            f"{' '.join(SUPPORTED_SUFFIXES)}",
+            f"unsupported file type {suffix!r}; supported: "
+            f"{' '.join(SUPPORTED_SUFFIXES)}, no suffix, or --format",
         )
     p = _check_readable(p)
-    fmt = suffix[1:]
     try:
-        points, faces = loader(p)
+        points, faces, *extra = loader(p)
     except RotorregError:
         raise
     except Exception as exc:  # a library's own error: wrap it, never let it leak
@@ -215,7 +241,9 @@ def load(path) -> Geometry:
     if len(points) == 0:
         raise FileError(p, "no points: the file holds 0 vertices, expected at least 1")
     faces = None if faces is None else _check_faces(faces, len(points), path=p)
-    return Geometry(points=points, faces=faces, path=str(path), format=fmt)
+    traj = extra[0] if extra else None
+    return Geometry(points=points, faces=faces, path=str(path), format=traj.format if traj else fmt,
+                    trajectory=traj)
 
 
 #: Suffixes :func:`save` writes (lower case, with the dot).
@@ -271,3 +299,51 @@ def save(path, points, faces=None, *, binary: bool = True) -> None:
             raise
         except Exception as exc:
             raise FileError(target, f"cannot write {suffix}: {_one_line(exc)}") from exc
+
+
+def write_moved(tmp, geometry: Geometry, matrix, output_suffix: str, *, precision: str | None = None) -> str | None:
+    """Write ``geometry``'s source file moved by ``matrix`` into the temporary file ``tmp``.
+
+    When ``output_suffix`` is the source's own (or the source is a trajectory), the source file is
+    rewritten moved by its format's mover: every attribute and element kept, coordinates moved,
+    normals rotated (not scaled). Otherwise the file is converted: coordinates and faces only.
+
+    Parameters
+    ----------
+    tmp : path
+        The staged output (from :meth:`rotorreg.files.OutputGroup.stage`).
+    geometry : Geometry
+        The loaded source.
+    matrix : (4, 4) array_like
+        ``x -> s R x + t``.
+    output_suffix : str
+        The output's suffix (lower case, with the dot).
+    precision : {None, "float32", "float64"}
+        The coordinate type written; ``None`` keeps the source's.
+
+    Returns
+    -------
+    str or None
+        A one-line note when the output is a conversion that keeps less than the source held.
+    """
+    m = Move(matrix, precision)
+    src = Path(geometry.path)
+    same = output_suffix == src.suffix.lower() or geometry.trajectory is not None
+    mover = _MOVERS.get(geometry.format)
+    if same and mover is not None:
+        try:
+            mover(src, Path(tmp), m)
+        except RotorregError:
+            raise
+        except Exception as exc:
+            raise FileError(src, f"cannot write it moved: {_one_line(exc)}") from exc
+        return None
+    saver = _SAVERS.get(output_suffix)
+    if saver is None:
+        raise FileError(tmp, f"cannot save as {output_suffix!r}; supported: {' '.join(SAVE_SUFFIXES)}")
+    if output_suffix == ".stl" and geometry.faces is None:
+        raise FileError(tmp, "STL stores triangles only: cannot save points without faces")
+    saver(Path(tmp), m.points(geometry.points), geometry.faces, True)
+    own = src.suffix or "the same format"
+    return (f"{src.suffix or 'the source'} written as {output_suffix}: only coordinates"
+            f"{' and triangles' if geometry.faces is not None else ''} are kept (write {own} to keep every attribute)")

@@ -6,6 +6,7 @@ None of them imports a heavy library.
 from __future__ import annotations
 
 import importlib
+import re
 from pathlib import Path
 
 import numpy as np
@@ -57,9 +58,33 @@ def _split(s: str, delim):
     return [t.strip() for t in s.split(delim)] if delim else s.split()
 
 
-def _delimiter(first_row: str):
-    """The separator of a text table, from its first data row: ``","``, ``";"`` or ``None`` (white space)."""
-    return "," if "," in first_row else (";" if ";" in first_row else None)
+_DECIMAL_COMMA = re.compile(r"[+-]?\d+,\d+(?:[eE][+-]?\d+)?")
+
+
+def _delimiter(first_row: str, p: Path | None = None, no: int = 0):
+    """The separator of a text table, from its first data row: ``","``, ``";"`` or ``None`` (white space).
+
+    A row whose white-space separated fields all look like ``17,71`` uses decimal commas: with a path,
+    that is a :class:`FileError` (such a row would otherwise read as twice as many numbers).
+    """
+    if ";" in first_row:
+        return ";"
+    if "," in first_row:
+        fields = first_row.split()
+        if p is not None and len(fields) >= 2 and all(_DECIMAL_COMMA.fullmatch(t) for t in fields):
+            raise FileError(p, f"line {no}: {_preview(first_row)} uses decimal commas; expected a decimal point "
+                               "(1.5, not 1,5)")
+        return ","
+    return None
+
+
+def _check_rows(p: Path, rows, what: str = "numbers") -> None:
+    """Refuse digit separators and non-ASCII characters in the ``(line number, text)`` data rows."""
+    blob = "\n".join(s for _, s in rows)
+    if blob.isascii() and "_" not in blob:
+        return
+    for no, s in rows:
+        _check_number_text(p, s, no, what)
 
 
 def _raise_not_a_number(p: Path, numbered_tokens, expected: str) -> None:
@@ -70,7 +95,8 @@ def _raise_not_a_number(p: Path, numbered_tokens, expected: str) -> None:
     for no, toks in numbered_tokens:
         for t in toks:
             if not _is_number(t):
-                raise FileError(p, f"line {no}: {_preview(t)} is not a number; expected {expected}") from None
+                hint = " (a decimal comma? expected a decimal point)" if _DECIMAL_COMMA.fullmatch(t) else ""
+                raise FileError(p, f"line {no}: {_preview(t)} is not a number{hint}; expected {expected}") from None
 
 
 def _data_rows(p: Path, lines: list[str], count_lines: bool = False) -> list[tuple[int, str]]:
@@ -104,7 +130,8 @@ def _parse_rows(p: Path, rows, ncols: int, exact: bool, expected: str):
     """
     if not rows:
         return np.empty((0, ncols)), np.empty(0, dtype=np.int64)
-    delim = _delimiter(rows[0][1])
+    _check_rows(p, rows)
+    delim = _delimiter(rows[0][1], p, rows[0][0])
     cells, short = [], None
     for no, s in rows:
         toks = _split(s, delim)
@@ -119,7 +146,10 @@ def _parse_rows(p: Path, rows, ncols: int, exact: bool, expected: str):
         raise  # pragma: no cover - np.array failed for another reason
     if short is not None:
         no, s, found = short
-        raise FileError(p, f"line {no}: expected {expected}, found {found} column(s): {_preview(s)}")
+        hint = ""
+        if delim == "," and found == 2 * ncols:
+            hint = "; decimal commas (1,5 for 1.5)? expected decimal points"
+        raise FileError(p, f"line {no}: expected {expected}, found {found} column(s): {_preview(s)}{hint}")
     lines = np.fromiter((no for no, _ in rows), dtype=np.int64, count=len(rows))
     return values, lines
 
@@ -197,3 +227,137 @@ def _xyz_columns(p: Path, columns: dict, where: str) -> np.ndarray:
             raise FileError(p, f"{where} field '{c}' is not a scalar number (dtype {col.dtype})")
         pts[:, j] = col
     return pts
+
+
+# --------------------------------------------------------------------------------------------
+# writing the source moved: the transform handed to every format's mover
+
+
+class Move:
+    """A similarity ``x -> s R x + t`` as the movers apply it: points moved, directions rotated.
+
+    Parameters
+    ----------
+    matrix : (4, 4) array_like
+        ``T_target_source`` (row-major, acting on column vectors). Its upper 3×3 block is ``s R``
+        with ``R`` a proper rotation and ``s > 0``.
+    precision : {None, "float32", "float64"}
+        The coordinate type to write; ``None`` keeps the source's.
+
+    Attributes
+    ----------
+    matrix : (4, 4) float64
+    linear : (3, 3) float64
+        ``s R``, applied to points.
+    rotation : (3, 3) float64
+        ``R`` alone, applied to normals (so unit normals stay unit under a scale).
+    translation : (3,) float64
+    """
+
+    def __init__(self, matrix, precision=None):
+        m = np.array(matrix, dtype=np.float64).reshape(4, 4)
+        self.matrix = m
+        self.linear = m[:3, :3].copy()
+        self.translation = m[:3, 3].copy()
+        s = float(np.cbrt(np.linalg.det(self.linear)))
+        self.scale = s
+        self.rotation = self.linear / s
+        self.precision = precision
+
+    def points(self, xyz) -> np.ndarray:
+        """``(n, 3)`` points moved, float64; NaN points stay NaN."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.asarray(xyz, dtype=np.float64) @ self.linear.T + self.translation
+
+    def directions(self, nxyz) -> np.ndarray:
+        """``(n, 3)`` direction vectors (normals) rotated by ``R``, float64; not scaled."""
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.asarray(nxyz, dtype=np.float64) @ self.rotation.T
+
+    def float_type(self, source_dtype) -> np.dtype:
+        """The float type to store moved coordinates read as ``source_dtype``.
+
+        ``--precision`` wins; else a float type stays itself and an integer type becomes float64
+        (an integer cannot hold rotated coordinates).
+        """
+        if self.precision is not None:
+            return np.dtype(self.precision)
+        d = np.dtype(source_dtype)
+        return d if d.kind == "f" else np.dtype(np.float64)
+
+
+#: Normal (direction) attribute names, as PLY, PCD and Open3D write them: (x, y, z) triples.
+NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))
+
+
+def _format_floats(values: np.ndarray, dtype) -> list[str]:
+    """Text for floats that reads back exactly in ``dtype``: ``%.17g`` for float64, ``%.9g`` for float32."""
+    fmt = "%.9g" if np.dtype(dtype) == np.float32 else "%.17g"
+    v = np.asarray(values, dtype=dtype).astype(np.float64)
+    return [fmt % x for x in v.ravel().tolist()]
+
+
+_TOKEN = re.compile(rb"[^\s,;]+")
+
+
+def _splice_rows(lines: list[bytes], row_lines, columns, new_text) -> None:
+    """Replace fields of text rows in place, keeping every other byte of the line.
+
+    Parameters
+    ----------
+    lines : list of bytes
+        The file's lines (each with its line ending), modified in place.
+    row_lines : (k,) int
+        0-based index into ``lines`` of each data row.
+    columns : sequence of int
+        The 0-based field positions to replace (fields are runs of bytes other than white space,
+        ``,`` and ``;``).
+    new_text : list of list of str
+        ``new_text[j][i]`` replaces field ``columns[j]`` of row ``i``.
+    """
+    cols = list(columns)
+    last = max(cols)
+    for i, li in enumerate(np.asarray(row_lines).tolist()):
+        line = lines[li]
+        spans = []
+        for k, m in enumerate(_TOKEN.finditer(line)):
+            spans.append(m.span())
+            if k >= last:
+                break
+        out, pos = [], 0
+        for j, c in sorted(enumerate(cols), key=lambda jc: jc[1]):
+            a, b = spans[c]
+            out.append(line[pos:a])
+            out.append(new_text[j][i].encode("ascii"))
+            pos = b
+        out.append(line[pos:])
+        lines[li] = b"".join(out)
+
+
+# --------------------------------------------------------------------------------------------
+# strict numbers: what Python's float() accepts beyond plain ASCII decimals is refused
+
+_DIGIT_SEPARATOR = re.compile(r"\d_\d")
+
+
+def _check_number_text(p: Path, text: str, first_line: int = 1, what: str = "numbers") -> None:
+    """Refuse digit separators (``1_000``) and non-ASCII characters (Unicode digits, ``−``) in numeric text.
+
+    Python's ``float`` (and so numpy) reads ``1_000`` as 1000 and ``٣`` as 3; a scan file holding
+    them was written by something else than a number formatter. ``first_line`` is the 1-based line
+    number of ``text``'s first line, for the message.
+    """
+    bad = _DIGIT_SEPARATOR.search(text)
+    kind = "a digit separator '_'"
+    if not text.isascii():
+        k = next(i for i, ch in enumerate(text) if ord(ch) > 127)
+        if bad is None or k < bad.start():
+            bad, kind = k, f"the non-ASCII character {text[k]!r} (U+{ord(text[k]):04X})"
+    if bad is None:
+        return
+    at = bad if isinstance(bad, int) else bad.start()
+    line = first_line + text.count("\n", 0, at)
+    start = text.rfind("\n", 0, at) + 1
+    end = text.find("\n", at)
+    row = text[start:] if end < 0 else text[start:end]
+    raise FileError(p, f"line {line}: {kind} in {_preview(row)}; expected plain decimal {what}")

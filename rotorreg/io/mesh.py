@@ -1,17 +1,17 @@
-"""Formats read with trimesh: OFF, STL, GLB and glTF (scenes flattened to world coordinates).
-
-OFF is written by a small writer of its own; STL and GLB by trimesh's exporters.
-"""
+"""Meshes: OFF (a reader and writer of its own), STL, GLB and glTF (read with trimesh, scenes flattened to
+world coordinates; written by trimesh's exporters), and their movers (the source rewritten moved)."""
 
 from __future__ import annotations
 
+import json
 import struct
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import FileError
-from ._common import _preview, _require
+from ..files import read_bytes as _read_bytes
+from ._common import _check_rows, _fan, _format_floats, _preview, _require, _splice_rows
 
 
 def _flatten_scene(scene):
@@ -64,16 +64,97 @@ def _sniff_stl(p: Path):
     )
 
 
-def _sniff_off(p: Path):
-    with open(p, "rb") as fh:
-        head = fh.read(4096)
-    for line in head.decode("latin-1").splitlines():
-        s = line.split("#", 1)[0].strip()
-        if s:
-            if s.split()[0].upper().endswith("OFF"):
-                return
-            break
-    raise FileError(p, f"not an OFF file: expected an 'OFF' first line, found {_preview(head[:24])}")
+def _off_layout(p: Path, raw: bytes):
+    """Parse an OFF file's structure: ``(keyword, counts, vertex rows, face rows)``.
+
+    Rows are ``(0-based line index, fields)``. Checked: the keyword (``OFF``, ``COFF``, ``NOFF``,
+    ``CNOFF``, ``STOFF``...; not 4-D ``4OFF`` or ``nOFF``), non-negative integer counts, and that the
+    file holds exactly the declared vertex and face rows and nothing after them.
+    """
+    if b"\x00" in raw[:4096]:
+        raise FileError(p, "not an OFF file: it holds binary data (binary OFF is not supported)")
+    lines = raw.decode("latin-1").splitlines()
+    content = []
+    for i, line in enumerate(lines):
+        fields = line.split("#", 1)[0].split()
+        if fields:
+            content.append((i, fields))
+    if not content or not content[0][1][0].upper().endswith("OFF"):
+        raise FileError(p, f"not an OFF file: expected an 'OFF' first line, found {_preview(raw[:24])}")
+    i0, first = content[0]
+    keyword = first[0].upper()
+    prefix = keyword[:-3]
+    if "4" in prefix or first[0][:-3].endswith("n"):
+        raise FileError(p, f"line {i0 + 1}: {first[0]} (4-D or n-D OFF) is not supported; expected 3-D OFF")
+    rest = content[1:]
+    if len(first) > 1:
+        counts_fields, counts_line, body = first[1:], i0, rest
+    elif rest:
+        counts_line, counts_fields = rest[0]
+        body = rest[1:]
+    else:
+        raise FileError(p, "OFF file ends after its keyword: expected a line 'vertices faces edges'")
+    try:
+        counts = [int(c) for c in counts_fields[:3]]
+    except ValueError:
+        counts = []
+    if len(counts) < 2 or any(c < 0 for c in counts):
+        raise FileError(p, f"line {counts_line + 1}: expected non-negative integer counts 'vertices faces edges', "
+                           f"found {_preview(' '.join(counts_fields))}")
+    nv, nf = counts[0], counts[1]
+    vertices, faces = body[:nv], body[nv : nv + nf]
+    if len(vertices) < nv or len(faces) < nf:
+        raise FileError(p, f"truncated OFF: the header declares {nv} vertices and {nf} faces, the file holds "
+                           f"{len(body)} data rows")
+    if len(body) > nv + nf:
+        extra = body[nv + nf][0]
+        raise FileError(p, f"line {extra + 1}: data after the {nv} vertices and {nf} faces the header declares")
+    return keyword, counts, vertices, faces
+
+
+def _load_off(p: Path):
+    raw = _read_bytes(p)
+    keyword, counts, vertices, faces = _off_layout(p, raw)
+    for i, fields in vertices:
+        if len(fields) < 3:
+            raise FileError(p, f"line {i + 1}: expected a vertex 'x y z', found {len(fields)} value(s)")
+    rows = [(i + 1, " ".join(f[:3])) for i, f in vertices]
+    _check_rows(p, rows)
+    try:
+        points = np.array([f[:3] for _, f in vertices], dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        from ._common import _raise_not_a_number
+
+        _raise_not_a_number(p, ((i + 1, f[:3]) for i, f in vertices), "a vertex 'x y z'")
+        raise  # pragma: no cover
+    polys = []
+    for i, fields in faces:
+        try:
+            k = int(fields[0])
+            idx = [int(v) for v in fields[1 : 1 + k]]
+        except ValueError:
+            idx, k = [], -1
+        if k < 3 or len(idx) != k:
+            raise FileError(p, f"line {i + 1}: expected a face 'k i1 ... ik' with k >= 3, "
+                               f"found {_preview(' '.join(fields))}")
+        polys.append(idx)
+    return points, (_fan(polys) if polys else None)
+
+
+def _move_off(src: Path, tmp: Path, m) -> None:
+    """Rewrite an OFF moved: vertex x y z moved (and NOFF normals rotated); header, comments, colours, faces
+    with their polygon sizes and every other byte kept."""
+    raw = _read_bytes(src)
+    keyword, _, vertices, _ = _off_layout(src, raw)
+    lines = raw.splitlines(keepends=True)
+    vals = np.array([f[:6 if "N" in keyword[:-3] else 3] for _, f in vertices], dtype=np.float64)
+    moved = m.points(vals[:, :3])
+    if "N" in keyword[:-3]:
+        moved = np.concatenate([moved, m.directions(vals[:, 3:6])], axis=1)
+    text = [_format_floats(moved[:, j], np.float64) for j in range(moved.shape[1])]
+    _splice_rows(lines, [i for i, _ in vertices], range(moved.shape[1]), text)
+    with open(tmp, "wb") as fh:
+        fh.write(b"".join(lines))
 
 
 def _sniff_gltf(p: Path, binary: bool):
@@ -81,6 +162,22 @@ def _sniff_gltf(p: Path, binary: bool):
         head = fh.read(64)
     if binary and not head.startswith(b"glTF"):
         raise FileError(p, f"not a GLB file: expected the magic 'glTF', found {_preview(head[:12])}")
+    if binary:
+        size = p.stat().st_size
+        length = struct.unpack("<I", head[8:12])[0] if len(head) >= 12 else -1
+        if length != size:
+            raise FileError(p, f"GLB header declares {length} bytes, the file holds {size}"
+                               f"{' (trailing data)' if size > length >= 0 else ''}")
+        pos = 12
+        with open(p, "rb") as fh:
+            while pos < size:
+                fh.seek(pos)
+                chunk = fh.read(8)
+                if len(chunk) < 8:
+                    raise FileError(p, f"byte {pos}: a GLB chunk header is cut short")
+                pos += 8 + struct.unpack("<I", chunk[:4])[0]
+        if pos != size:
+            raise FileError(p, f"GLB chunks end at byte {pos}, the file holds {size} bytes")
     if not binary and not head.lstrip().startswith(b"{"):
         raise FileError(
             p, f"not a glTF file: expected JSON text starting with '{{', found {_preview(head[:12])}"
@@ -92,8 +189,6 @@ def _trimesh_loader(file_type: str):
         trimesh = _require("trimesh", "trimesh", f"reading .{file_type} files")
         if file_type == "stl":
             _sniff_stl(p)
-        elif file_type == "off":
-            _sniff_off(p)
         else:
             _sniff_gltf(p, binary=file_type == "glb")
         scene = trimesh.load_scene(str(p), file_type=file_type, process=False)
@@ -129,12 +224,79 @@ def _trimesh_saver(file_type: str):
     return saver
 
 
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
+
+
+def _move_stl(src: Path, tmp: Path, m) -> None:
+    """Rewrite an STL moved: vertices moved, facet normals rotated; binary: header and attribute bytes kept;
+    ASCII: every line other than the ``facet normal`` and ``vertex`` numbers kept."""
+    raw = _read_bytes(src)
+    n = struct.unpack("<I", raw[80:84])[0] if len(raw) >= 84 else -1
+    if len(raw) == 84 + 50 * n:
+        rec = np.frombuffer(raw, dtype=_STL_RECORD, count=n, offset=84).copy()
+        rec["vertices"] = m.points(rec["vertices"].reshape(-1, 3)).reshape(-1, 3, 3)
+        rec["normal"] = m.directions(rec["normal"])
+        with open(tmp, "wb") as fh:
+            fh.write(raw[:84])
+            fh.write(rec.tobytes())
+        return
+    lines = raw.splitlines(keepends=True)
+    for key, cols, fn in ((b"vertex", (1, 2, 3), m.points), (b"facet", (2, 3, 4), m.directions)):
+        rows = [i for i, line in enumerate(lines) if line.split()[:1] == [key]]
+        if rows:
+            vals = np.array([lines[i].split()[cols[0]:cols[0] + 3] for i in rows], dtype=np.float64)
+            moved = fn(vals)
+            _splice_rows(lines, rows, cols, [_format_floats(moved[:, j], np.float32) for j in range(3)])
+    with open(tmp, "wb") as fh:
+        fh.write(b"".join(lines))
+
+
+def _scene_moved(doc: dict, m) -> dict:
+    """A glTF document whose every scene is moved: a new root node carrying the transform (``matrix``,
+    column-major as glTF stores it) above the scene's former root nodes. Nodes, meshes, accessors and
+    buffers are untouched, so the file keeps its materials, textures, animations and float32 data."""
+    nodes = doc.setdefault("nodes", [])
+    scenes = doc.get("scenes") or [{"nodes": [i for i in range(len(nodes))
+                                               if not any(i in n.get("children", ()) for n in nodes)]}]
+    matrix = [float(v) for v in m.matrix.T.ravel()]
+    for scene in scenes:
+        nodes.append({"name": "rotorreg_transform", "matrix": matrix, "children": list(scene.get("nodes", []))})
+        scene["nodes"] = [len(nodes) - 1]
+    doc["scenes"] = scenes
+    doc.setdefault("scene", 0)
+    return doc
+
+
+def _move_glb(src: Path, tmp: Path, m) -> None:
+    raw = _read_bytes(src)
+    magic, version, length = struct.unpack("<4sII", raw[:12])
+    chunk_len, chunk_type = struct.unpack("<I4s", raw[12:20])
+    if magic != b"glTF" or chunk_type != b"JSON" or length != len(raw):
+        raise FileError(src, f"not a GLB 2 file with a JSON first chunk of the declared length {length}")
+    doc = _scene_moved(json.loads(raw[20 : 20 + chunk_len]), m)
+    text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    rest = raw[20 + chunk_len :]
+    with open(tmp, "wb") as fh:
+        fh.write(struct.pack("<4sII", b"glTF", version, 12 + 8 + len(text) + len(rest)))
+        fh.write(struct.pack("<I4s", len(text), b"JSON"))
+        fh.write(text)
+        fh.write(rest)
+
+
+def _move_gltf(src: Path, tmp: Path, m) -> None:
+    doc = _scene_moved(json.loads(_read_bytes(src).decode("utf-8")), m)
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=2)
+
+
 LOADERS = {
-    ".off": _trimesh_loader("off"),
+    ".off": _load_off,
     ".stl": _trimesh_loader("stl"),
     ".glb": _trimesh_loader("glb"),
     ".gltf": _trimesh_loader("gltf"),
 }
+MOVERS = {"off": _move_off, "stl": _move_stl, "glb": _move_glb, "gltf": _move_gltf}
 SAVERS = {
     ".off": _save_off,
     ".stl": _trimesh_saver("stl"),

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import read_bytes as _read_bytes
-from ._common import _fan, _preview, _raise_not_a_number, _text_lines
+from ._common import _check_rows, _fan, _format_floats, _preview, _raise_not_a_number, _splice_rows, _text_lines
 
 
 def _load_obj(p: Path):
@@ -46,12 +46,39 @@ def _load_obj(p: Path):
             polys.append(idx)
     if not verts:
         raise FileError(p, "no vertices: expected 'v x y z' lines, found none")
+    _check_rows(p, [(no, " ".join(v)) for no, v in zip(vlines, verts)])
     try:
         points = np.array(verts, dtype=np.float64)
     except ValueError:
         _raise_not_a_number(p, zip(vlines, verts), "'v x y z'")
         raise  # pragma: no cover - np.array failed for another reason
     return points, (_fan(polys) if polys else None)
+
+
+def _move_obj(src: Path, tmp: Path, m) -> None:
+    """Rewrite an OBJ moved: the x y z of each ``v`` line moved and each ``vn`` rotated; every other line and
+    byte (``vt``, faces with their polygon sizes, groups, ``mtllib``, comments, line endings) copied as is."""
+    raw = _read_bytes(src)
+    lines = raw.splitlines(keepends=True)
+    v_rows, vn_rows, v_vals, vn_vals = [], [], [], []
+    for i, line in enumerate(lines):
+        parts = line.split(b"#", 1)[0].split()
+        key = parts[0] if parts else b""
+        if key == b"v":
+            v_rows.append(i)
+            v_vals.append(parts[1:4])
+        elif key == b"vn":
+            vals = parts[1:4]
+            if len(vals) != 3:
+                raise FileError(src, f"line {i + 1}: expected 'vn x y z', found {len(vals)} value(s)")
+            vn_rows.append(i)
+            vn_vals.append(vals)
+    for rows, vals, fn in ((v_rows, v_vals, m.points), (vn_rows, vn_vals, m.directions)):
+        if rows:
+            moved = fn(np.array(vals, dtype=np.float64).reshape(-1, 3))
+            _splice_rows(lines, rows, (1, 2, 3), [_format_floats(moved[:, j], np.float64) for j in range(3)])
+    with open(tmp, "wb") as fh:
+        fh.write(b"".join(lines))
 
 
 def _save_obj(tmp: Path, points, faces, binary):
@@ -64,3 +91,4 @@ def _save_obj(tmp: Path, points, faces, binary):
 
 LOADERS = {".obj": _load_obj}
 SAVERS = {".obj": _save_obj}
+MOVERS = {"obj": _move_obj}

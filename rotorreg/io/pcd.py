@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import FileError
 from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
-from ._common import _parse_rows, _preview, _require, _xyz_columns
+from ._common import NORMAL_NAMES, _format_floats, _parse_rows, _preview, _require, _splice_rows, _xyz_columns
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT",
              "POINTS", "DATA")  # fmt: skip
@@ -107,19 +107,22 @@ def _load_pcd(p: Path):
     pypcd4 = _require("pypcd4", "pypcd4", "reading binary PCD files")
     itemsize = sum(s * c for s, c in zip(h["size"], h["count"]))
     available = len(raw) - offset
-    if h["data"] == "binary" and available < n * itemsize:
+    if h["data"] == "binary" and available != n * itemsize:
+        what = "truncated PCD" if available < n * itemsize else "trailing bytes after the PCD data"
         raise FileError(
             p,
-            f"truncated PCD: {n} points of {itemsize} bytes need {n * itemsize} bytes of data, "
+            f"{what}: {n} points of {itemsize} bytes need {n * itemsize} bytes of data from byte {offset}, "
             f"found {available}",
         )
     if h["data"] == "binary_compressed":
         if available < 8:
             raise FileError(p, "truncated PCD: the compressed data block is missing")
         compressed, uncompressed = struct.unpack("<II", raw[offset : offset + 8])
-        if available - 8 < compressed:
+        # PCL pads a binary_compressed file with zero bytes (it sizes the file before compressing): allowed
+        if available - 8 < compressed or raw[offset + 8 + compressed :].strip(b"\x00"):
+            what = "truncated PCD" if available - 8 < compressed else "non-zero trailing bytes after the PCD data"
             raise FileError(
-                p, f"truncated PCD: expected {compressed} compressed bytes, found {available - 8}"
+                p, f"{what}: expected {compressed} compressed bytes from byte {offset + 8}, found {available - 8}"
             )
         if uncompressed != n * itemsize:
             raise FileError(
@@ -151,19 +154,134 @@ def _load_pcd(p: Path):
 
 
 def _save_pcd(tmp: Path, points, faces, binary):
+    """x y z as float64 in ``DATA ascii`` (``%.17g``): Open3D reads binary float64 PCD as zeros, so binary
+    float64 is never written."""
     n = len(points)
     header = (
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\n"
         f"TYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\n"
-        f"DATA {'binary' if binary else 'ascii'}\n"
+        "DATA ascii\n"
     )
     with open(tmp, "wb") as fh:
         fh.write(header.encode("ascii"))
-        if binary:
-            fh.write(np.ascontiguousarray(points, dtype="<f8").tobytes())
+        np.savetxt(fh, points, fmt="%.17g")
+
+
+# --- writing the source moved ---------------------------------------------------------------------
+
+
+def _record_dtype(h) -> np.dtype:
+    """The little-endian record of one point (duplicate field names such as PCL's ``_`` padding renamed)."""
+    fields, seen = [], set()
+    for i, (name, size, kind, count) in enumerate(zip(h["fields"], h["size"], h["type"], h["count"])):
+        key = name if name not in seen else f"{name}__{i}"
+        seen.add(key)
+        base = np.dtype(f"<{kind.lower()}{size}")
+        fields.append((key, base) if count == 1 else (key, base, (count,)))
+    return np.dtype(fields)
+
+
+def _move_pcd(src: Path, tmp: Path, m) -> None:
+    """Rewrite a PCD moved: the header kept line for line (WIDTH/HEIGHT, VIEWPOINT, comments), x y z moved,
+    ``normal_x/y/z`` rotated, every other field (rgb, intensity, curvature, padding) kept, NaN points NaN.
+
+    ``binary`` and ``binary_compressed`` stay so, except that binary float64 coordinates are written as
+    ``DATA ascii``, which Open3D reads (it reads binary float64 PCD as zeros).
+    """
+    raw = _read_bytes(src)
+    h, offset, _ = _pcd_header(src, raw)
+    n = h["points"]
+    fields = h["fields"]
+    normals = next((c for c in NORMAL_NAMES if all(f in fields for f in c)), None)
+    moved_names = list("xyz") + list(normals or ())
+    header_lines = raw[:offset].splitlines(keepends=True)
+    coord_size = {c: h["size"][fields.index(c)] for c in "xyz"}
+    want = {c: (m.float_type(f"f{coord_size[c]}") if h["type"][fields.index(c)] == "F"
+                else m.float_type("i8")).itemsize for c in "xyz"}
+    if any(want[c] != coord_size[c] for c in "xyz"):
+        h = dict(h, size=[want.get(f, sz) if f in "xyz" else sz for f, sz in zip(fields, h["size"])],
+                 type=["F" if f in "xyz" else t for f, t in zip(fields, h["type"])])
+        header_lines = _replace_header(header_lines, SIZE=" ".join(map(str, h["size"])), TYPE=" ".join(h["type"]))
+    if h["data"] == "ascii":
+        lines = raw[offset:].splitlines(keepends=True)
+        rows = [i for i, line in enumerate(lines) if line.strip()]
+        starts = np.cumsum(h["count"]) - h["count"]
+        cols = [int(starts[fields.index(c)]) for c in moved_names]
+        vals = np.array([[line.split()[c] for c in cols] for line in (lines[i] for i in rows)], dtype=np.float64)
+        new = _moved_columns(m, vals.reshape(len(rows), len(cols)), normals)
+        text = [_format_floats(new[:, j], np.dtype(f"f{h['size'][fields.index(c)]}"))
+                for j, c in enumerate(moved_names)]
+        _splice_rows(lines, rows, cols, text)
+        with open(tmp, "wb") as fh:
+            fh.write(b"".join(header_lines))
+            fh.write(b"".join(lines))
+        return
+    src_h, _, _ = _pcd_header(src, raw)
+    in_dtype, out_dtype = _record_dtype(src_h), _record_dtype(h)
+    if h["data"] == "binary":
+        data = np.frombuffer(raw, dtype=in_dtype, count=n, offset=offset)
+    else:
+        lzf = _require("lzf", "python-lzf", "reading binary_compressed PCD files")
+        compressed, size = struct.unpack("<II", raw[offset : offset + 8])
+        buffer = lzf.decompress(raw[offset + 8 : offset + 8 + compressed], size)
+        data, pos = np.empty(n, dtype=in_dtype), 0
+        for name in in_dtype.names:
+            nbytes = in_dtype[name].itemsize * n
+            data[name] = np.frombuffer(buffer, dtype=in_dtype[name].base, count=nbytes // in_dtype[name].base.itemsize,
+                                       offset=pos).reshape(data[name].shape)
+            pos += nbytes
+    out = data.astype(out_dtype)
+    new = _moved_columns(m, np.stack([data[c] for c in moved_names], axis=1), normals)
+    for j, c in enumerate(moved_names):
+        out[c] = new[:, j]
+    if h["data"] == "binary" and any(out_dtype[c] == np.float64 for c in "xyz"):
+        header_lines = _replace_header(header_lines, DATA="ascii")
+        with open(tmp, "wb") as fh:
+            fh.write(b"".join(header_lines))
+            columns = [out[name].reshape(n, -1) for name in out_dtype.names]
+            formats = []
+            for name in out_dtype.names:
+                kind = out_dtype[name].base
+                width = out[name].reshape(n, -1).shape[1]
+                formats += [("%.17g" if kind == np.float64 else "%.9g") if kind.kind == "f" else "%d"] * width
+            np.savetxt(fh, np.concatenate([c.astype(np.float64) for c in columns], axis=1), fmt=formats)
+        return
+    with open(tmp, "wb") as fh:
+        fh.write(b"".join(header_lines))
+        if h["data"] == "binary":
+            fh.write(out.tobytes())
         else:
-            np.savetxt(fh, points, fmt="%.17g")
+            lzf = _require("lzf", "python-lzf", "writing binary_compressed PCD files")
+            plain = b"".join(np.ascontiguousarray(out[name]).tobytes() for name in out_dtype.names)
+            packed = lzf.compress(plain)
+            if packed is None:  # incompressible: store it uncompressed
+                fh.seek(0)
+                fh.truncate()
+                fh.write(b"".join(_replace_header(header_lines, DATA="binary")))
+                fh.write(out.tobytes())
+                return
+            fh.write(struct.pack("<II", len(packed), len(plain)))
+            fh.write(packed)
+
+
+def _moved_columns(m, values, normals) -> np.ndarray:
+    out = m.points(values[:, :3])
+    return np.concatenate([out, m.directions(values[:, 3:6])], axis=1) if normals else out
+
+
+def _replace_header(lines: list[bytes], **new) -> list[bytes]:
+    """PCD header lines with the lines of the keys in ``new`` replaced (same line endings)."""
+    out = []
+    for line in lines:
+        parts = line.split()
+        key = parts[0].decode("ascii", errors="replace").upper() if parts else ""
+        if key in new:
+            ending = line[len(line.rstrip(b"\r\n")):]
+            line = f"{key} {new[key]}".encode("ascii") + ending
+        out.append(line)
+    return out
 
 
 LOADERS = {".pcd": _load_pcd}
 SAVERS = {".pcd": _save_pcd}
+MOVERS = {"pcd": _move_pcd}

@@ -9,7 +9,16 @@ import numpy as np
 from ..errors import FileError
 from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
-from ._common import _fan, _preview, _require, _xyz_columns
+from ._common import (
+    NORMAL_NAMES,
+    _check_number_text,
+    _fan,
+    _format_floats,
+    _preview,
+    _require,
+    _splice_rows,
+    _xyz_columns,
+)
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -45,7 +54,7 @@ def _ply_header(raw: bytes):
             elements.append((t[1], int(t[2]), []))
         elif t[0] == "property" and elements:
             if t[1] == "list" and len(t) == 5:
-                elements[-1][2].append((t[4], True, _PLY_TYPES.get(t[3], "f8")))
+                elements[-1][2].append((t[4], True, _PLY_TYPES.get(t[3], "f8"), _PLY_TYPES.get(t[2], "u1")))
             elif len(t) == 3:
                 elements[-1][2].append((t[2], False, _PLY_TYPES.get(t[1], "f8")))
     return fmt, elements, body
@@ -68,9 +77,9 @@ def _ply_ascii_lenient(p: Path, raw: bytes):
                 p, f"truncated PLY: element '{name}' declares {count} rows, the file ends before"
             )
         if name == "vertex":
-            if any(is_list for _, is_list, _ in props):
+            if any(is_list for _, is_list, *_ in props):
                 raise FileError(p, "PLY vertex element has list properties: cannot read it")
-            names = [n for n, _, _ in props]
+            names = [n for n, *_ in props]
             cols = {}
             toks = [r.split() for r in rows]
             for i, t in enumerate(toks):
@@ -144,6 +153,7 @@ def _load_ply(p: Path):
     except UnicodeDecodeError as exc:
         raise FileError(p, f"bad PLY header: not ASCII text ({_one_line(exc)})") from exc
 
+    _check_ply_size(p, data)
     names = [e.name for e in data.elements]
     if "vertex" not in names:
         raise FileError(
@@ -170,6 +180,151 @@ def _load_ply(p: Path):
     return points, faces
 
 
+def _element_size(el) -> int | None:
+    """Bytes per row of a binary PLY element read by plyfile, or None if it has variable-length lists."""
+    size = 0
+    for prop in el.properties:
+        if hasattr(prop, "len_dtype"):
+            return None
+        size += np.dtype(prop.val_dtype).itemsize
+    return size
+
+
+def _check_ply_size(p: Path, data) -> None:
+    """The body must hold what the header declares, no more: trailing rows or bytes are an error."""
+    raw_size = p.stat().st_size
+    with open(p, "rb") as fh:
+        head = fh.read(1 << 16)
+    header = _ply_header(head)
+    if header is None:
+        return
+    fmt, elements, body = header
+    if fmt == "ascii":
+        text = _read_ascii_body(p, body)
+        rows = sum(1 for line in text.splitlines() if line.strip())
+        declared = sum(count for _, count, _ in elements)
+        if rows != declared:
+            counts = ", ".join(f"{count} {name}" for name, count, _ in elements)
+            raise FileError(p, f"the header declares {declared} rows ({counts}), the body holds {rows} non-blank lines")
+        _check_number_text(p, text, head[:body].count(b"\n") + 1)
+        return
+    expected = 0
+    for name, count, props in elements:
+        row = 0
+        for prop in props:
+            if prop[1]:
+                lists = _fixed_list_length(data, name)
+                if lists is None:
+                    return  # variable-length lists: plyfile read exactly the declared rows
+                row += np.dtype(prop[3]).itemsize + lists * np.dtype(prop[2]).itemsize
+            else:
+                row += np.dtype(prop[2]).itemsize
+        expected += count * row
+    if raw_size != body + expected:
+        what = "trailing bytes after" if raw_size > body + expected else "fewer bytes than"
+        raise FileError(p, f"{what} the declared elements: the header declares {expected} bytes of data at byte "
+                           f"{body}, the file holds {raw_size - body}")
+
+
+def _fixed_list_length(data, name) -> int | None:
+    """The list length of an element plyfile memory-mapped with a known list length, else None."""
+    el = data[name]
+    if el.data.dtype.names is None:
+        return None
+    for field in el.data.dtype.names:
+        sub = el.data.dtype.fields[field][0]
+        if sub.subdtype is not None:
+            return int(np.prod(sub.subdtype[1]))
+    return None
+
+
+def _read_ascii_body(p: Path, body: int) -> str:
+    return _read_bytes(p)[body:].decode("ascii", errors="replace")
+
+
+# --- writing the source moved ---------------------------------------------------------------------
+
+_TYPE_NAMES = {"f4": "float", "f8": "double"}
+
+
+def _move_ply(src: Path, tmp: Path, m) -> None:
+    """Rewrite a PLY moved: header and every element kept byte for byte, the vertex x y z moved and normals
+    rotated in place (binary: in the vertex block; ASCII: in the vertex rows' fields)."""
+    raw = _read_bytes(src)
+    fmt, elements, body = _ply_header(raw)
+    names = [e[0] for e in elements]
+    vi = names.index("vertex")
+    vprops = elements[vi][2]
+    if any(prop[1] for prop in vprops):
+        raise FileError(src, "PLY vertex element has list properties: cannot write it moved")
+    pnames = [prop[0] for prop in vprops]
+    types = {prop[0]: prop[2] for prop in vprops}
+    normals = next((n for n in NORMAL_NAMES if all(c in pnames for c in n)), None)
+    coord_types = {c: m.float_type(types[c]) for c in "xyz"}
+    header = raw[:body]
+    if any(np.dtype(types[c]) != coord_types[c] for c in "xyz"):
+        header = _retype_header(header, vi, {c: coord_types[c] for c in "xyz"})
+    n = elements[vi][1]
+    if fmt == "ascii":
+        lines = raw[body:].splitlines(keepends=True)
+        start = sum(count for _, count, _ in elements[:vi])
+        row_lines = [i for i, line in enumerate(lines) if line.strip()][start : start + n]
+        toks = [lines[i].split() for i in row_lines]
+        xyz = np.array([[t[pnames.index(c)] for c in "xyz"] for t in toks], dtype=np.float64).reshape(n, 3)
+        cols = [pnames.index(c) for c in "xyz"]
+        moved = m.points(xyz)
+        text = [_format_floats(moved[:, j], coord_types[c]) for j, c in enumerate("xyz")]
+        if normals:
+            nrm = np.array([[t[pnames.index(c)] for c in normals] for t in toks], dtype=np.float64).reshape(n, 3)
+            rotated = m.directions(nrm)
+            cols += [pnames.index(c) for c in normals]
+            text += [_format_floats(rotated[:, j], types[c]) for j, c in enumerate(normals)]
+        _splice_rows(lines, row_lines, cols, text)
+        with open(tmp, "wb") as fh:
+            fh.write(header)
+            fh.write(b"".join(lines))
+        return
+    order = ">" if fmt == "binary_big_endian" else "<"
+    offset = body
+    for name, count, props in elements[:vi]:
+        if any(prop[1] for prop in props):
+            raise FileError(src, f"PLY element '{name}' before the vertices has lists: cannot write it moved")
+        offset += count * sum(np.dtype(prop[2]).itemsize for prop in props)
+    dtype = np.dtype([(prop[0], order + prop[2]) for prop in vprops])
+    vertex = np.frombuffer(raw, dtype=dtype, count=n, offset=offset)
+    out_dtype = np.dtype([(c, order + (coord_types[c].str[1:] if c in "xyz" else prop[2]))
+                          for c, prop in zip(pnames, vprops)])
+    moved = vertex.astype(out_dtype)
+    xyz = np.stack([vertex[c] for c in "xyz"], axis=1)
+    new = m.points(xyz)
+    for j, c in enumerate("xyz"):
+        moved[c] = new[:, j]
+    if normals:
+        rotated = m.directions(np.stack([vertex[c] for c in normals], axis=1))
+        for j, c in enumerate(normals):
+            moved[c] = rotated[:, j]
+    with open(tmp, "wb") as fh:
+        fh.write(header)
+        fh.write(raw[body:offset])
+        fh.write(moved.tobytes())
+        fh.write(raw[offset + n * dtype.itemsize:])
+
+
+def _retype_header(header: bytes, vertex_index: int, new_types: dict) -> bytes:
+    """The PLY header with the vertex element's properties ``new_types`` (name -> float dtype) retyped."""
+    lines = header.split(b"\n")
+    element = -1
+    for i, line in enumerate(lines):
+        t = line.split()
+        if t[:1] == [b"element"]:
+            element += 1
+        elif element == vertex_index and len(t) == 3 and t[0] == b"property":
+            name = t[2].decode("ascii")
+            if name in new_types:
+                lines[i] = b"property " + _TYPE_NAMES[new_types[name].str[1:]].encode() + b" " + t[2]
+    return b"\n".join(lines)
+
+
 def _save_ply(tmp: Path, points, faces, binary):
     plyfile = _require("plyfile", "plyfile", "writing PLY files")
     vertex = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
@@ -190,3 +345,4 @@ def _save_ply(tmp: Path, points, faces, binary):
 
 LOADERS = {".ply": _load_ply}
 SAVERS = {".ply": _save_ply}
+MOVERS = {"ply": _move_ply}

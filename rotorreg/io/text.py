@@ -10,17 +10,69 @@ import numpy as np
 from ..errors import FileError
 from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
-from ._common import _data_rows, _parse_rows, _preview, _text_lines
+from . import trajectory
+from ._common import _data_rows, _format_floats, _parse_rows, _preview, _splice_rows, _text_lines
+
+#: Suffixes whose format says "x y z first, then other columns" (``.xyzn``: then a normal).
+_XYZ_FIRST = (".xyz", ".xyzn", ".xyzrgb", ".pts")
 
 
-def _text_loader(count_lines: bool = False):
+def _text_loader(suffix: str):
+    """A loader for text points with ``suffix``.
+
+    ``.xyz .xyzn .xyzrgb .pts`` (and ``--format xyz``): the first three columns of rows of three or
+    more. ``.txt``, ``.csv`` and no suffix: exactly three columns, or a trajectory by its shape
+    (:func:`.trajectory.sniff`), else an error.
+    """
+
     def loader(p: Path):
         lines = _text_lines(p, _read_bytes(p), "point")
-        rows = _data_rows(p, lines, count_lines=count_lines)
-        values, _ = _parse_rows(p, rows, 3, False, "at least 3 numeric columns (x y z)")
+        rows = _data_rows(p, lines, count_lines=suffix == ".pts")
+        if suffix not in _XYZ_FIRST:
+            fmt = trajectory.sniff(p, rows, suffix)
+            if fmt is not None:
+                return trajectory.FORMAT_LOADERS[fmt](p)
+        if suffix == ".pts":
+            _check_pts_count(p, lines, len(rows))
+        exact = suffix not in _XYZ_FIRST
+        expected = "3 numeric columns (x y z)" if exact else "at least 3 numeric columns (x y z)"
+        values, _ = _parse_rows(p, rows, 3, exact, expected)
         return values, None
 
+    loader.__name__ = f"_load_{suffix[1:] or 'text'}"
     return loader
+
+
+def _check_pts_count(p: Path, lines, n_rows: int) -> None:
+    """A PTS file's leading point count (if any) must equal its number of rows."""
+    for no, line in enumerate(lines, 1):
+        s = line.strip()
+        if not s or s.startswith(("#", "//")):
+            continue
+        if s.isdigit() and int(s) != n_rows:
+            raise FileError(p, f"line {no}: the PTS header declares {int(s)} points, the file holds {n_rows} rows")
+        return
+
+
+def _move_text(suffix: str):
+    """The mover of a text point file: x y z (and ``.xyzn``'s normal) replaced, every other byte kept."""
+
+    def mover(src: Path, tmp: Path, m):
+        raw = _read_bytes(src)
+        lines = raw.splitlines(keepends=True)
+        rows = _data_rows(src, _text_lines(src, raw, "point"), count_lines=suffix == ".pts")
+        ncols = 6 if suffix == ".xyzn" else 3
+        values, _ = _parse_rows(src, rows, ncols, False, f"at least {ncols} numeric columns")
+        moved = [m.points(values[:, :3])]
+        if ncols == 6:
+            moved.append(m.directions(values[:, 3:6]))
+        moved = np.concatenate(moved, axis=1)
+        text = [_format_floats(moved[:, j], m.float_type(np.float64)) for j in range(ncols)]
+        _splice_rows(lines, [no - 1 for no, _ in rows], range(ncols), text)
+        with open(tmp, "wb") as fh:
+            fh.write(b"".join(lines))
+
+    return mover
 
 
 def _load_npy_array(p: Path) -> np.ndarray:
@@ -72,6 +124,12 @@ def _load_npy(p: Path):
     return arr.astype(np.float64), None
 
 
+def _move_npy(src: Path, tmp: Path, m):
+    arr = _load_npy_array(src)
+    with open(tmp, "wb") as fh:
+        np.save(fh, m.points(arr).astype(m.float_type(arr.dtype)), allow_pickle=False)
+
+
 def _save_npy(tmp: Path, points, faces, binary):
     with open(tmp, "wb") as fh:
         np.save(fh, points, allow_pickle=False)
@@ -87,15 +145,8 @@ def _text_saver(delimiter: str, count_line: bool = False):
     return saver
 
 
-LOADERS = {
-    ".xyz": _text_loader(),
-    ".xyzn": _text_loader(),
-    ".xyzrgb": _text_loader(),
-    ".pts": _text_loader(count_lines=True),
-    ".txt": _text_loader(),
-    ".csv": _text_loader(),
-    ".npy": _load_npy,
-}
+_TEXT = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv")
+LOADERS = {**{s: _text_loader(s) for s in _TEXT}, ".npy": _load_npy, "": _text_loader("")}
 SAVERS = {
     ".npy": _save_npy,
     ".xyz": _text_saver(" "),
@@ -103,3 +154,7 @@ SAVERS = {
     ".pts": _text_saver(" ", count_line=True),
     ".csv": _text_saver(","),
 }
+#: Movers by format name (the suffix without its dot; ``text`` for a suffix-less file).
+MOVERS = {**{s[1:]: _move_text(s) for s in _TEXT}, "npy": _move_npy, "text": _move_text("")}
+#: Readers by ``--format`` name.
+FORMAT_LOADERS = {"xyz": _text_loader(".xyz")}
