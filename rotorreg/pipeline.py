@@ -6,7 +6,6 @@ Load both files → pair the points (by index or a correspondence file) → chec
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,8 +16,8 @@ import numpy as np
 from . import __version__, io
 from .errors import DegenerateError, FileError, InputError, NonFiniteError, UsageError
 from .files import STDOUT, OutputGroup, check_output, same_file
-from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
-from .transform import Transform
+from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, error_statistics, register
+from .transform import Transform, matrix_to_quaternion
 
 
 @dataclass
@@ -124,25 +123,11 @@ def _matching_time_indices(stamps_1, stamps_2, max_diff, offset_2):
     return keep, best.astype(np.int64)
 
 
-def error_statistics(e) -> dict:
-    """evo's statistics of errors ``e`` (k,): ``rmse, mean, median, std, min, max, sse`` (as ``get_all_statistics``).
-
-    ``std`` is the population standard deviation (``numpy.std``), ``sse`` the sum of squares.
-    """
-    e = np.asarray(e, dtype=np.float64)
-    with np.errstate(over="ignore"):
-        sq = e * e
-        return {"rmse": math.sqrt(float(np.mean(sq))), "mean": float(np.mean(e)), "median": float(np.median(e)),
-                "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "sse": float(np.sum(sq))}
-
-
 def rotation_errors_deg(R_target, R_source, R) -> np.ndarray:
     """Angles (degrees) of ``R_target_i^T · R · R_source_i``: the rotational APE of the aligned poses, as evo's
     ``APE(PoseRelation.rotation_angle_deg)`` (the angle of ``inv(ref_i) · est_i``)."""
-    from .io.trajectory import matrices_to_quaternions
-
     E = np.einsum("nji,jk,nkl->nil", R_target, R, R_source)
-    q = matrices_to_quaternions(E)
+    q = matrix_to_quaternion(E)
     return np.degrees(2 * np.arctan2(np.linalg.norm(q[:, 1:], axis=1), np.abs(q[:, 0])))
 
 

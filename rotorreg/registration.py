@@ -22,6 +22,7 @@ __all__ = [
     "RotationEstimate",
     "Registration",
     "estimate_rotation",
+    "error_statistics",
     "register",
 ]
 
@@ -40,8 +41,20 @@ _TINY = 2.0**-900
 
 # --- validation ----------------------------------------------------------------------------------
 
+def _coordinates(value):
+    """The ``(N, 3)`` coordinates of an Open3D ``PointCloud``/``TriangleMesh`` or a trimesh ``Trimesh``/``PointCloud``
+    (duck-typed: a ``vertices`` or ``points`` attribute, no import), else ``value`` itself."""
+    if isinstance(value, (np.ndarray, list, tuple)):
+        return value
+    for attr in ("vertices", "points"):
+        coords = getattr(value, attr, None)
+        if coords is not None and not callable(coords):
+            return np.asarray(coords)
+    return value
+
+
 def _as_points(name, value) -> np.ndarray:
-    a = real_array(name, value, "an array of shape (..., N, 3)")
+    a = real_array(name, _coordinates(value), "an array of shape (..., N, 3)")
     if a.ndim < 2 or a.shape[-1] != 3:
         raise InputError(f"expected `{name}` to have shape (N, 3) or (..., N, 3), got {a.shape}")
     return a
@@ -570,18 +583,12 @@ class Registration(Transform):
         r = self.residuals
         d["centroid_source"] = np.asarray(self.centroid_source).tolist()
         d["centroid_target"] = np.asarray(self.centroid_target).tolist()
-        with np.errstate(over="ignore"):
-            sse = float(np.sum(r * r))
+        stats = error_statistics(r)
         d["metrics"] = {
             "n": int(self.n),
             "rmse_before": self.rmse_before,
             "rmse": self.rmse,
-            "mean": float(np.mean(r)),
-            "median": _median(r),
-            "std": float(np.std(r)),
-            "min": float(r.min()),
-            "max": float(r.max()),
-            "sse": sse if math.isfinite(sse) else None,
+            **{k: stats[k] for k in ("mean", "median", "std", "min", "max", "sse")},
         }
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),
@@ -592,6 +599,25 @@ class Registration(Transform):
         if self.robust is not None:
             d["robust"] = dict(self.robust)
         return d
+
+
+def error_statistics(e) -> dict:
+    """evo's statistics of errors ``e`` (k,) (its ``get_all_statistics``): ``rmse, mean, median, std, min, max, sse``.
+
+    ``std`` is the population standard deviation (``numpy.std``), ``sse`` the sum of squares. Computed on
+    ``e`` scaled by a power of two (exact), so coordinates near 1e300 give finite values; ``sse`` is
+    ``None`` where it exceeds the float range.
+    """
+    e = np.asarray(e, dtype=np.float64)
+    top = float(np.max(e)) if len(e) else 0.0
+    k = math.frexp(top)[1] if top > 0 and math.isfinite(top) else 0
+    s = np.ldexp(e, -k)
+    sq = s * s
+    with np.errstate(over="ignore"):
+        sse = math.ldexp(float(np.sum(sq)), 2 * k) if k < 512 else math.inf
+    return {"rmse": math.ldexp(math.sqrt(float(np.mean(sq))), k), "mean": math.ldexp(float(np.mean(s)), k),
+            "median": _median(e), "std": math.ldexp(float(np.std(s)), k), "min": float(np.min(e)),
+            "max": float(np.max(e)), "sse": sse if math.isfinite(sse) else None}
 
 
 def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None, *, scale: bool = False,

@@ -147,6 +147,12 @@ class Transform:
         return M
 
     @property
+    def transformation(self) -> np.ndarray:
+        """The ``(4, 4)`` matrix as a new C-contiguous float64 array, the form Open3D's ``geometry.transform(T)``
+        and trimesh's ``apply_transform(T)`` take (Open3D's ``RegistrationResult.transformation`` name)."""
+        return np.ascontiguousarray(self.matrix, dtype=np.float64)
+
+    @property
     def axis_angle(self):
         """``(axis (..., 3), angle (...))``: unit axis and angle in radians in ``[0, π]``.
 

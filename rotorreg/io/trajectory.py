@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import read_bytes as _read_bytes
+from ..transform import matrix_to_quaternion, quaternion_to_matrix
 from ._common import (
     _check_rows,
     _data_rows,
@@ -60,47 +61,6 @@ class Trajectory:
     quaternions: np.ndarray | None = None
 
 
-def quaternions_to_matrices(q) -> np.ndarray:
-    """``(n, 4)`` quaternions ``(w, x, y, z)`` (normalised here, as evo does) to ``(n, 3, 3)`` rotations."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=1)
-
-
-def matrices_to_quaternions(R) -> np.ndarray:
-    """``(n, 3, 3)`` rotations to ``(n, 4)`` unit quaternions ``(w, x, y, z)`` (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    t = np.trace(R, axis1=1, axis2=2)
-    d = np.stack([t, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
-    k = np.argmax(d, axis=1)
-    q = np.empty((len(R), 4))
-    for case in range(4):
-        m = k == case
-        if not m.any():
-            continue
-        r = R[m]
-        if case == 0:
-            s = 2 * np.sqrt(1 + t[m])
-            q[m] = np.stack([s / 4, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
-                             (r[:, 1, 0] - r[:, 0, 1]) / s], axis=1)
-        else:
-            i = case - 1
-            j, l_ = (i + 1) % 3, (i + 2) % 3
-            s = 2 * np.sqrt(1 + r[:, i, i] - r[:, j, j] - r[:, l_, l_])
-            qv = np.empty((int(m.sum()), 4))
-            qv[:, 0] = (r[:, l_, j] - r[:, j, l_]) / s
-            qv[:, 1 + i] = s / 4
-            qv[:, 1 + j] = (r[:, j, i] + r[:, i, j]) / s
-            qv[:, 1 + l_] = (r[:, l_, i] + r[:, i, l_]) / s
-            q[m] = qv
-    return q
-
-
 def _rows(p: Path):
     lines = _read_bytes(p).decode("utf-8-sig", errors="replace").splitlines()
     return _data_rows(p, lines)
@@ -131,9 +91,12 @@ def sniff(p: Path, rows, suffix: str) -> str | None:
     if n == 8:
         raise FileError(p, f"line {no}: 8 comma-separated columns fit a TUM or an EuRoC trajectory (no "
                            "'#timestamp' header); give --format tum or --format euroc")
+    hint = ""
+    if delim == "," and n == 6:
+        hint = "; 6 comma-separated values may be x y z with decimal commas (17,71 for 17.71): use decimal points"
     raise FileError(p, f"line {no}: {n} columns; a {suffix or 'suffix-less'} file holds x y z (3 columns) or a "
                        "trajectory (tum: 8, kitti: 12, euroc: a '#timestamp' CSV); for x y z followed by other "
-                       "columns use .xyz or --format xyz")
+                       f"columns use .xyz or --format xyz{hint}")
 
 
 def _header_line(p: Path) -> str | None:
@@ -157,10 +120,10 @@ def read(p: Path, fmt: str) -> Trajectory:
         raise FileError(p, f"no poses: expected rows of {ncols} numbers ({fmt} trajectory)")
     if fmt == "tum":
         q = _unit(p, values[:, [7, 4, 5, 6]], rows)
-        return Trajectory(fmt, values[:, 0].copy(), values[:, 1:4].copy(), quaternions_to_matrices(q), q)
+        return Trajectory(fmt, values[:, 0].copy(), values[:, 1:4].copy(), quaternion_to_matrix(q), q)
     if fmt == "euroc":
         q = _unit(p, values[:, 4:8], rows)
-        return Trajectory(fmt, values[:, 0] / 1e9, values[:, 1:4].copy(), quaternions_to_matrices(q), q)
+        return Trajectory(fmt, values[:, 0] / 1e9, values[:, 1:4].copy(), quaternion_to_matrix(q), q)
     poses = values.reshape(-1, 3, 4)
     return Trajectory(fmt, None, poses[:, :, 3].copy(), poses[:, :, :3].copy())
 
@@ -204,7 +167,7 @@ def write_moved(src: Path, tmp: Path, m, fmt: str) -> None:
         cols, values = range(12), pose
     else:
         # q_R ⊗ q_i: the file's quaternion sign convention carries over
-        q = _quaternion_product(matrices_to_quaternions(m.rotation[None])[0], traj.quaternions)
+        q = _quaternion_product(matrix_to_quaternion(m.rotation), traj.quaternions)
         if fmt == "tum":
             cols, values = range(1, 8), np.concatenate([pos, q[:, 1:], q[:, :1]], axis=1)
         else:
