@@ -358,9 +358,13 @@ def run_benchmarks(quick=False, only="all", echo=print):
         from bench_batch import bench_batch_files
 
         bench_batch_files(echo, quick)
+    if only in ("files", "all"):
+        from bench_files import bench_files
+
+        bench_files(echo, quick)
 
 
-TABLES = ("register", "batch", "robust", "cli", "batch-files", "all")
+TABLES = ("register", "batch", "robust", "cli", "batch-files", "files", "all")
 
 
 def main(argv=None) -> int:

@@ -599,3 +599,40 @@ def test_register_takes_open3d_and_trimesh_objects():
     res = rotorreg.register(trimesh.PointCloud(t.vertices), trimesh.PointCloud(t2.vertices))
     t.apply_transform(res.transformation)
     assert np.abs(t.vertices - t2.vertices).max() < 1e-14
+
+
+# --- conversions: every format we write is read back by the peers ------------------------------------------
+
+
+def test_every_saved_format_reads_back_in_open3d_and_trimesh(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    trimesh = pytest.importorskip("trimesh")
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(30, 3)) * 5
+    faces = np.r_[rng.permutation(30).reshape(10, 3), rng.integers(0, 30, size=(10, 3))]   # every vertex used
+    readers = {".ply": ("o3d", "trimesh"), ".pcd": ("o3d",), ".obj": ("o3d", "trimesh"), ".off": ("o3d", "trimesh"),
+               ".stl": ("o3d", "trimesh"), ".glb": ("trimesh",), ".xyz": ("o3d",), ".pts": ("o3d",)}
+    for suffix, peers in readers.items():
+        path = tmp_path / f"s{suffix}"
+        io.save(path, pts, faces)
+        tol = 2.0**-23 * 5 * np.abs(pts).max() if suffix in (".stl", ".glb") else 0.0
+        exp = io.load(path).points
+        assert np.abs(exp - pts).max() <= tol if suffix != ".stl" else True, suffix
+        for peer in peers:
+            if peer == "o3d":
+                if suffix in (".pcd", ".xyz", ".pts"):
+                    got = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+                else:
+                    got = np.asarray(o3d.io.read_triangle_mesh(str(path)).vertices)
+            else:
+                got = np.asarray(trimesh.load(path, process=False, force="mesh").vertices)
+            if suffix == ".stl" or (suffix, peer) == (".obj", "o3d"):
+                # a triangle soup, vertices possibly merged by the reader (STL), or re-ordered by face and held
+                # as float32 (Open3D's OBJ reader): each of ours is one of theirs
+                ref = pts[faces].reshape(-1, 3) if suffix == ".stl" else pts
+                tol = max(tol, 2.0**-23 * np.abs(pts).max())
+                assert np.abs(got[:, None] - ref[None]).max(axis=2).min(axis=0).max() <= tol, (suffix, peer)
+            else:
+                if (suffix, peer) == (".off", "o3d"):     # Open3D's OFF reader holds float32
+                    tol = max(tol, 2.0**-24 * np.abs(pts).max())
+                assert np.abs(got - pts).max() <= tol, (suffix, peer)
