@@ -120,10 +120,10 @@ def test_ply_from_plyfile_keeps_every_element_and_type(tmp_path):
         assert b["vertex"].data.dtype == a["vertex"].data.dtype          # float32 stays float32
         xyz = np.stack([a["vertex"][c] for c in "xyz"], 1)
         got = np.stack([b["vertex"][c] for c in "xyz"], 1)
-        assert np.array_equal(got, moved(xyz).astype(np.float32))
+        assert np.abs(got - moved(xyz)).max() <= 2.0**-24 * np.abs(moved(xyz)).max()   # float32 rounding
         n_got = np.stack([b["vertex"]["n" + c] for c in "xyz"], 1)
         n_src = np.stack([a["vertex"]["n" + c] for c in "xyz"], 1).astype(np.float64)
-        assert np.array_equal(n_got, (n_src @ R.T).astype(np.float32))
+        assert np.abs(n_got - n_src @ R.T).max() <= 2.0**-24
         for name in ("red", "green", "blue", "quality"):
             assert np.array_equal(b["vertex"][name], a["vertex"][name])
         assert [list(f) for f in b["face"]["vertex_indices"]] == [list(f) for f in a["face"]["vertex_indices"]]
@@ -182,7 +182,7 @@ def test_pcd_float64_binary_is_written_so_open3d_reads_it(tmp_path):
     back = np.asarray(o3d.io.read_point_cloud(str(out)).points)
     assert np.abs(back - moved(pts)).max() < 1e-12                 # Open3D reads binary float64 PCD as zeros
     assert b"DATA ascii" in out.read_bytes()[:400]
-    assert np.array_equal(io.load(out).points, moved(pts))         # float64 kept exactly
+    assert np.array_equal(io.load(out).points, io.Move(T).points(pts))    # the float64 values, exactly
     rows = out.read_text().splitlines()[-100:]
     assert [int(r.split()[3]) for r in rows] == list(range(0, 300, 3))
 

@@ -265,14 +265,12 @@ class Move:
         self.precision = precision
 
     def points(self, xyz) -> np.ndarray:
-        """``(n, 3)`` points moved, float64; NaN points stay NaN."""
-        with np.errstate(invalid="ignore", over="ignore"):
-            return np.asarray(xyz, dtype=np.float64) @ self.linear.T + self.translation
+        """``(n, 3)`` (or ``(..., 3)``) points moved, float64; NaN points stay NaN."""
+        return _affine(xyz, self.linear, self.translation)
 
     def directions(self, nxyz) -> np.ndarray:
         """``(n, 3)`` direction vectors (normals) rotated by ``R``, float64; not scaled."""
-        with np.errstate(invalid="ignore", over="ignore"):
-            return np.asarray(nxyz, dtype=np.float64) @ self.rotation.T
+        return _affine(nxyz, self.rotation, None)
 
     def float_type(self, source_dtype) -> np.dtype:
         """The float type to store moved coordinates read as ``source_dtype``.
@@ -284,6 +282,23 @@ class Move:
             return np.dtype(self.precision)
         d = np.dtype(source_dtype)
         return d if d.kind == "f" else np.dtype(np.float64)
+
+
+def _affine(v, A, t) -> np.ndarray:
+    """``v @ A.T (+ t)`` for ``(..., 3)`` rows, as three scaled column sums in float64: no BLAS call, which for
+    a tall ``(n, 3) @ (3, 3)`` product is slower than the arithmetic (and threads on a loaded machine)."""
+    v = np.asarray(v)
+    x, y, z = (v[..., k].astype(np.float64, copy=False) for k in range(3))
+    out = np.empty(v.shape[:-1] + (3,), dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for i in range(3):
+            r = out[..., i]
+            np.multiply(x, A[i, 0], out=r)
+            r += y * A[i, 1]
+            r += z * A[i, 2]
+            if t is not None:
+                r += t[i]
+    return out
 
 
 #: Normal (direction) attribute names, as PLY, PCD and Open3D write them: (x, y, z) triples.
