@@ -5,10 +5,15 @@ the file's vertices in the file's order: no merging of duplicates, no dropping o
 NaN or infinite points, no re-ordering. Every loader here is chosen or written for that.
 
 Each format family lives in a module of its own that exports ``LOADERS`` and ``SAVERS`` (suffix to
-function); this package merges them into one suffix table, through which :func:`load` and
-:func:`save` dispatch. A loader takes the checked path and returns ``(points, faces or None)``; a
-saver takes ``(tmp path, points (n, 3) float64, faces (m, 3) int64 or None, binary)`` and writes
-the temporary file.
+function) and, optionally, ``MOVERS`` (format name to function) and ``FORMAT_LOADERS`` (``--format``
+name to loader); this package merges them into one table each, through which :func:`load`,
+:func:`save` and :func:`write_moved` dispatch. A loader takes the checked path and returns
+``(points, faces or None)`` (a trajectory loader adds a third item, the
+:class:`~.trajectory.Trajectory`); a saver takes ``(tmp path, points (n, 3) float64, faces (m, 3)
+int64 or None, binary)`` and writes the temporary file; a mover takes ``(source path, tmp path,
+Move)`` and writes the source file moved into the temporary file: every attribute and element kept,
+coordinates moved by ``Move.points``, direction attributes (normals) rotated by ``Move.directions``,
+the coordinate type from ``Move.float_type``.
 
 ======================================  ========  ==================================================
 suffix                                  module    how it is read
@@ -51,6 +56,11 @@ or ``//`` are skipped, as is anything after a ``#``; the first remaining line is
 skipped, when *none* of its fields is a number (``x y z``, ``//X,Y,Z``); for ``.pts`` a line that
 is a single integer (a point count) is skipped. Any other row that does not parse is an error
 naming its 1-based line number.
+
+Text tables: ``.xyz .xyzn .xyzrgb .pts`` (and ``--format xyz``) read the first three columns of rows of
+three or more; ``.txt``, ``.csv`` and suffix-less files hold exactly three columns or a trajectory of
+:mod:`.trajectory` (TUM, KITTI, EuRoC, by shape), anything else is an error. Every reader refuses
+digit separators, non-ASCII digits, decimal commas and counts that differ from what the file holds.
 
 glTF scenes (``.glb``/``.gltf``) are flattened to world coordinates (each node's transform is
 applied) and concatenated in the file's mesh/primitive order (the order of trimesh's

@@ -118,6 +118,12 @@ def _ply_ascii_lenient(p: Path, raw: bytes):
         pos += count
     if points is None:
         raise FileError(p, "PLY header declares no 'vertex' element")
+    extra = [i for i, line in enumerate(lines[pos:]) if line.strip()]
+    if extra:
+        declared = sum(count for _, count, _ in elements)
+        raise FileError(p, f"line {header_lines + pos + extra[0] + 1}: data after the {declared} rows the header "
+                           f"declares ({len(extra)} more non-blank line(s))")
+    _check_number_text(p, raw[body_start:].decode("ascii", errors="replace"), header_lines + 1)
     return points, faces
 
 
@@ -210,16 +216,16 @@ def _check_ply_size(p: Path, data) -> None:
         return
     expected = 0
     for name, count, props in elements:
-        row = 0
+        fixed = _fixed_list_length(data, name)
         for prop in props:
-            if prop[1]:
-                lists = _fixed_list_length(data, name)
-                if lists is None:
-                    return  # variable-length lists: plyfile read exactly the declared rows
-                row += np.dtype(prop[3]).itemsize + lists * np.dtype(prop[2]).itemsize
-            else:
-                row += np.dtype(prop[2]).itemsize
-        expected += count * row
+            if not prop[1]:
+                expected += count * np.dtype(prop[2]).itemsize
+            elif fixed is not None:
+                expected += count * (np.dtype(prop[3]).itemsize + fixed * np.dtype(prop[2]).itemsize)
+            else:   # variable-length lists, read by plyfile as object arrays: their lengths give the bytes
+                column = data[name].data[prop[0]]
+                total = int(sum(len(v) for v in column))
+                expected += count * np.dtype(prop[3]).itemsize + total * np.dtype(prop[2]).itemsize
     if raw_size != body + expected:
         what = "trailing bytes after" if raw_size > body + expected else "fewer bytes than"
         raise FileError(p, f"{what} the declared elements: the header declares {expected} bytes of data at byte "
