@@ -314,9 +314,11 @@ def save(path, points, faces=None, *, binary: bool = True) -> None:
 def write_moved(tmp, geometry: Geometry, matrix, output_suffix: str, *, precision: str | None = None) -> str | None:
     """Write ``geometry``'s source file moved by ``matrix`` into the temporary file ``tmp``.
 
-    When ``output_suffix`` is the source's own (or the source is a trajectory), the source file is
+    When ``output_suffix`` is the source's own (for a trajectory also ``.txt``, ``.csv``, ``.tum`` or none), the
+    source file is
     rewritten moved by its format's mover: every attribute and element kept, coordinates moved,
-    normals rotated (not scaled). Otherwise the file is converted: coordinates and faces only.
+    normals rotated (not scaled). Otherwise the file is converted: coordinates and faces only (a
+    trajectory's positions).
 
     Parameters
     ----------
@@ -338,7 +340,8 @@ def write_moved(tmp, geometry: Geometry, matrix, output_suffix: str, *, precisio
     """
     m = Move(matrix, precision)
     src = Path(geometry.path)
-    same = output_suffix == src.suffix.lower() or geometry.trajectory is not None
+    same = output_suffix == src.suffix.lower() or (
+        geometry.trajectory is not None and output_suffix in (".txt", ".csv", ".tum", ""))
     mover = _MOVERS.get(geometry.format)
     if same and mover is not None:
         try:
