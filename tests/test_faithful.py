@@ -390,6 +390,11 @@ BAD = {
     "sep.ply": ("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
                 "end_header\n0 0 1_0\n1 1 1\n", "digit separator"),
     "sep.obj": ("v 1_0 0 0\nv 0 1 0\nv 0 0 1\n", "digit separator"),
+    "face.obj": ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 \u0663\n", "is not an integer index"),
+    "face.off": ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2_0\n", "expected a face"),
+    "vcg.ply": ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+                "3 0 1 2 7 7\n3 0 1 2\n", "data after the 4 rows"),
 }
 
 
@@ -418,6 +423,15 @@ def test_binary_trailing_and_missing_bytes_are_refused(tmp_path):
                            ("short.pcd", "truncated")]:
         with pytest.raises(rotorreg.RotorregError, match=fragment):
             io.load(tmp_path / name)
+    # polygons (variable-length lists) then one byte too many
+    faces = np.empty(2, dtype=[("vertex_indices", "O")])
+    faces["vertex_indices"] = [np.array([0, 1, 2, 3], dtype=np.int32), np.array([0, 1, 2], dtype=np.int32)]
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(faces, "face")]
+                    ).write(str(tmp_path / "poly.ply"))
+    assert io.load(tmp_path / "poly.ply").faces.shape == (3, 3)
+    (tmp_path / "poly_trail.ply").write_bytes((tmp_path / "poly.ply").read_bytes() + b"\0")
+    with pytest.raises(rotorreg.RotorregError, match="trailing bytes"):
+        io.load(tmp_path / "poly_trail.ply")
     trimesh = pytest.importorskip("trimesh")
     trimesh.creation.box().export(tmp_path / "box.glb")
     (tmp_path / "trail.glb").write_bytes((tmp_path / "box.glb").read_bytes() + b"\0" * 8)
@@ -567,6 +581,14 @@ def test_trajectory_cli_and_offset(tmp_path):
     assert proc.returncode == 1 and "no timestamps match" in proc.stderr
     proc = run("align", est, gt, "--t-offset", "-5", "--json", check_rc=0)
     assert '"rotation_deg"' in proc.stdout and '"pairs": 30' in proc.stdout
+    proc = run("align", est, gt, "--format", "nope")
+    assert proc.returncode == 2 and "--format nope" in proc.stderr
+    # a trajectory written to a point format gets its positions, and says so
+    mat = tmp_path / "T.txt"
+    np.savetxt(mat, T)
+    proc = run("apply", mat, est, tmp_path / "est.ply", check_rc=0)
+    assert "only coordinates" in proc.stdout
+    assert np.abs(io.load(tmp_path / "est.ply").points - moved(io.load(est).points)).max() < 1e-14
     # a KITTI-shaped file is never read as points
     kitti = tmp_path / "poses.txt"
     np.savetxt(kitti, np.tile(np.c_[np.eye(3), np.ones(3)].ravel()[None], (5, 1)))

@@ -78,6 +78,14 @@ def _delimiter(first_row: str, p: Path | None = None, no: int = 0):
     return None
 
 
+def _index(token: str) -> int:
+    """An ASCII decimal integer (a face index or count); ``ValueError`` otherwise, where ``int`` would also take
+    ``1_0`` or non-ASCII digits."""
+    if not token.isascii() or "_" in token:
+        raise ValueError(f"not a plain decimal integer: {token!r}")
+    return int(token)
+
+
 def _check_rows(p: Path, rows, what: str = "numbers") -> None:
     """Refuse digit separators and non-ASCII characters in the ``(line number, text)`` data rows."""
     blob = "\n".join(s for _, s in rows)

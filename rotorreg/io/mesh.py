@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import read_bytes as _read_bytes
-from ._common import _check_rows, _fan, _format_floats, _preview, _require, _splice_rows
+from ._common import _check_rows, _fan, _format_floats, _index, _preview, _require, _splice_rows
 
 
 def _flatten_scene(scene):
@@ -130,8 +130,8 @@ def _load_off(p: Path):
     polys = []
     for i, fields in faces:
         try:
-            k = int(fields[0])
-            idx = [int(v) for v in fields[1 : 1 + k]]
+            k = _index(fields[0])
+            idx = [_index(v) for v in fields[1 : 1 + k]]
         except ValueError:
             idx, k = [], -1
         if k < 3 or len(idx) != k:

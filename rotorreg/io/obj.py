@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import read_bytes as _read_bytes
-from ._common import _check_rows, _fan, _format_floats, _preview, _raise_not_a_number, _splice_rows, _text_lines
+from ._common import _check_rows, _fan, _format_floats, _index, _preview, _raise_not_a_number, _splice_rows, _text_lines
 
 
 def _load_obj(p: Path):
@@ -33,7 +33,7 @@ def _load_obj(p: Path):
             idx = []
             for tok in parts[1:]:
                 try:
-                    i = int(tok.split("/", 1)[0])
+                    i = _index(tok.split("/", 1)[0].lstrip("-")) * (-1 if tok.startswith("-") else 1)
                 except ValueError:
                     raise FileError(
                         p, f"line {no}: face vertex {_preview(tok)} is not an integer index"

@@ -14,6 +14,7 @@ from ._common import (
     _check_number_text,
     _fan,
     _format_floats,
+    _index,
     _preview,
     _require,
     _splice_rows,
@@ -105,8 +106,8 @@ def _ply_ascii_lenient(p: Path, raw: bytes):
             for i, r in enumerate(rows):
                 t, k = r.split(), -1
                 try:
-                    k = int(t[0])
-                    idx = [int(v) for v in t[1 : 1 + k]]
+                    k = _index(t[0])
+                    idx = [_index(v) for v in t[1 : 1 + k]]
                 except (ValueError, IndexError):
                     idx = []
                 if not t or len(idx) != k:
