@@ -581,6 +581,8 @@ def test_trajectory_cli_and_offset(tmp_path):
     assert proc.returncode == 1 and "no timestamps match" in proc.stderr
     proc = run("align", est, gt, "--t-offset", "-5", "--json", check_rc=0)
     assert '"rotation_deg"' in proc.stdout and '"pairs": 30' in proc.stdout
+    summary = run("align", est, gt, "--t-offset", "-5", check_rc=0).stdout
+    assert "30 of 30 source poses associated" in summary and "rotation err" in summary
     proc = run("align", est, gt, "--format", "nope")
     assert proc.returncode == 2 and "--format nope" in proc.stderr
     # a trajectory written to a point format gets its positions, and says so

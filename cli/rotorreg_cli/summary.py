@@ -27,6 +27,12 @@ def format_summary(report) -> str:
         f"  degeneracy   g_H = {d['diagnostics']['degeneracy']:.4g} "
         + ("(well determined)" if d["diagnostics"]["well_determined"] else "(ILL-DETERMINED)"),
     ]
+    traj = d.get("trajectory")
+    if traj:
+        rot = m["rotation_deg"]
+        lines.append(f"  trajectory   {traj['source_format']} -> {traj['target_format']}: {traj['pairs']} of "
+                     f"{traj['source_poses']} source poses associated; APE mean {m['mean']:.6g}, std {m['std']:.6g}")
+        lines.append(f"  rotation err rmse {rot['rmse']:.6g} deg  (max {rot['max']:.6g}, median {rot['median']:.6g})")
     for w in report.warnings:
         lines.append(f"  warning      {w}")
     rob = d.get("robust")
