@@ -419,8 +419,11 @@ def test_binary_trailing_and_missing_bytes_are_refused(tmp_path):
               "DATA binary\n").encode()
     (tmp_path / "trail.pcd").write_bytes(header + bytes(24) + b"\x07")
     (tmp_path / "short.pcd").write_bytes(header + bytes(20))
+    np.save(tmp_path / "a.npy", np.zeros((3, 3)))
+    (tmp_path / "trail.npy").write_bytes((tmp_path / "a.npy").read_bytes() + b"\0" * 8)
+    assert io.load(tmp_path / "a.npy").points.shape == (3, 3)
     for name, fragment in [("trail.ply", "trailing bytes"), ("trail.pcd", "trailing bytes"),
-                           ("short.pcd", "truncated")]:
+                           ("short.pcd", "truncated"), ("trail.npy", "trailing bytes")]:
         with pytest.raises(rotorreg.RotorregError, match=fragment):
             io.load(tmp_path / name)
     # polygons (variable-length lists) then one byte too many

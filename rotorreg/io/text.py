@@ -109,6 +109,16 @@ def _load_npy_array(p: Path) -> np.ndarray:
         raise FileError(p, "is an .npz archive, expected a single .npy array")
     if arr.dtype.kind not in "iuf":
         raise FileError(p, f"expected a real numeric array, found dtype {arr.dtype}")
+    with open(p, "rb") as fh:
+        version = np.lib.format.read_magic(fh)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+            np.lib.format.read_array_header_2_0
+        read_header(fh)
+        data_start = fh.tell()
+    size = p.stat().st_size
+    if size != data_start + arr.nbytes:
+        raise FileError(p, f"trailing bytes after the array: its header declares {arr.shape} {arr.dtype} "
+                           f"({arr.nbytes} bytes from byte {data_start}), the file holds {size - data_start}")
     return arr
 
 
