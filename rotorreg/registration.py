@@ -11,8 +11,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .errors import DegenerateError, InputError, NonFiniteError
-from .estimators import ESTIMATORS
+from . import kernel as _kernel
+from .errors import DegenerateError, EstimationError, InputError, NonFiniteError
+from .estimators import ESTIMATORS, CovarianceEstimate
 from .transform import Transform, quaternion_to_matrix, real_array, rotation_entries
 
 __all__ = [
@@ -106,7 +107,10 @@ class _Moments:
     ``Σ w|q̃|²``, the centroids (``p̃ = p − p̄`` when centred) and the total weight. Values are in the
     units of the data divided by ``2**exp_p`` (source) and ``2**exp_q`` (target)."""
 
-    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q")
+    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q", "est")
+
+    def __init__(self):
+        self.est = None     # the compiled kernel's rotor estimate, computed with the moments
 
 
 def _small_gram(P, Q, w, centre):
@@ -229,6 +233,34 @@ def _moments_batch(P, Q, w, centre):
     return m
 
 
+def _moments_compiled(kernel, P, Q, w, centre, estimate):
+    """Moments (and with ``estimate`` the rotor estimate) of every problem from the compiled kernel's one
+    blocked pass (rotorreg/_kernel/kernel.c): each block of 256 points centred at its own mean with a residual
+    correction, blocks merged by Welford updates, so every path centres as accurately as a two-pass sum."""
+    rows = kernel.solve(P, Q, w, centre, estimate)
+    m = _Moments()
+    m.exp_p = m.exp_q = 0
+    if P.ndim == 2:
+        r = rows.tolist()
+        m.b, m.spp, m.sqq, m.total = tuple(r[:9]), r[9], r[10], r[17]
+        m.cp, m.cq = rows[11:14], rows[14:17]
+        if estimate:
+            m.est = CovarianceEstimate(tuple(r[18:22]), r[22], r[23], int(r[24]), rows[26:35].reshape(3, 3))
+            ok = r[25]
+    else:
+        m.b = tuple(np.moveaxis(rows[..., :9], -1, 0))
+        m.spp, m.sqq, m.total = rows[..., 9], rows[..., 10], rows[..., 17]
+        m.cp, m.cq = rows[..., 11:14], rows[..., 14:17]
+        if estimate:
+            q = np.moveaxis(rows[..., 18:22], -1, 0)
+            m.est = CovarianceEstimate(tuple(q), rows[..., 22], rows[..., 23], rows[..., 24].astype(np.int64),
+                                       rows[..., 26:35].reshape(rows.shape[:-1] + (3, 3)))
+            ok = rows[..., 25].all()
+    if estimate and not ok and np.isfinite(rows[..., :11]).all():
+        raise EstimationError("the rotor estimator found no positive-definite shift (non-finite data?)")
+    return m
+
+
 def _needs_rescale(m) -> bool:
     """True where the sums of squares or ``B`` over- or underflowed (or NaN/Inf came in)."""
     if isinstance(m.spp, float):
@@ -244,10 +276,16 @@ def _needs_rescale(m) -> bool:
     return bool(((squares < _TINY) | (squares > _HUGE)).any())
 
 
-def _moments(P, Q, w, centre):
-    """Moments with validity checks; data too large or small for squares is rescaled by powers of 2."""
+def _moments(P, Q, w, centre, method=None):
+    """Moments with validity checks; data too large or small for squares is rescaled by powers of 2.
+    With the compiled kernel and ``method="rotor"`` the estimate comes with them (``m.est``)."""
     single = P.ndim == 2
-    compute = _moments_single if single else _moments_batch
+    kernel = _kernel.compiled()
+    if kernel is not None:
+        def compute(P, Q, w, centre):
+            return _moments_compiled(kernel, P, Q, w, centre, method == "rotor")
+    else:
+        compute = _moments_single if single else _moments_batch
     with np.errstate(over="ignore", invalid="ignore"):   # NaN/Inf and overflow are detected below
         m = compute(P, Q, w, centre)
     if not _needs_rescale(m):
@@ -272,6 +310,8 @@ def _moments(P, Q, w, centre):
 
 def _run_method(method, m):
     """The estimator of ``method`` (from :data:`~rotorreg.estimators.ESTIMATORS`) on the moments ``m``."""
+    if m.est is not None:           # the compiled kernel estimated with the moments
+        return m.est
     return ESTIMATORS[method].solve(m.b, m.spp, m.sqq, isinstance(m.spp, float))
 
 
@@ -477,7 +517,7 @@ def estimate_rotation(source: ArrayLike, target: ArrayLike, weights: ArrayLike |
     _check_method(method)
     _check_flag("allow_degenerate", allow_degenerate)
     single = P.ndim == 2
-    est = _run_method(method, _moments(P, Q, w, centre=False))
+    est = _run_method(method, _moments(P, Q, w, centre=False, method=method))
     _check_degeneracy(est.gap, allow_degenerate, P, w, single, centred=False)
     iterations = int(est.iterations) if single else np.asarray(est.iterations, dtype=np.int64)
     return RotationEstimate(_quaternion_array(est.quaternion, single), est.rotation, est.gap, iterations, method)
@@ -499,8 +539,9 @@ class Registration(Transform):
 
     @classmethod
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
-              centroid_source, centroid_target, source, target, weights):
+              centroid_source, centroid_target, source, target, weights, kernel="numpy"):
         self = object.__new__(cls)
+        self.kernel = kernel
         self.rotation = rotation
         self.translation = translation
         self.scale = scale
@@ -581,6 +622,7 @@ class Registration(Transform):
             "degeneracy": float(self.degeneracy),
             "well_determined": bool(self.well_determined),
             "iterations": int(self.iterations),
+            "kernel": self.kernel,
         }
         d["method"] = self.method
         if self.robust is not None:
@@ -631,6 +673,10 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     >>> bool(np.allclose(res.matrix[:3, 3], [1, 2, 3])), res.rmse < 1e-12
     (True, True)
     """
+    if weights is None and method == "rotor" and robust is None and inlier_threshold is None:
+        fast = _register_fast(source, target, scale, allow_degenerate)
+        if fast is not None:
+            return fast
     P, Q, w = _validate(source, target, weights)
     _check_method(method)
     _check_flag("scale", scale)
@@ -656,10 +702,26 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     return res
 
 
+def _register_fast(source, target, scale, allow_degenerate):
+    """One float64 (N, 3) pair without weights: validation, moments, estimate and transform in one call of
+    the compiled kernel; ``None`` where the general path must run (no kernel, another input, NaN, sums out of
+    range, a degenerate problem: that path then gives the error or the rescaled answer)."""
+    kernel = _kernel.compiled()
+    if kernel is None or (scale is not True and scale is not False) or \
+            (allow_degenerate is not True and allow_degenerate is not False):
+        return None
+    out = kernel.register_single(source, target, scale)
+    if out is None or not (allow_degenerate or out[4] >= DEGENERATE_BELOW):
+        return None
+    R, t, s, q, gap, iterations, cp, cq = out[:8]
+    return Registration._make(R, t, s, q, degeneracy=gap, iterations=iterations, method="rotor", centroid_source=cp,
+                              centroid_target=cq, source=source, target=target, weights=None, kernel="compiled")
+
+
 def _register_arrays(P, Q, w, scale, method) -> Registration:
     """:func:`register` on validated float64 arrays, degenerate or not (the caller decides)."""
     single = P.ndim == 2
-    m = _moments(P, Q, w, centre=True)
+    m = _moments(P, Q, w, centre=True, method=method)
     est = _run_method(method, m)
     q, mu1, gap, its = est.quaternion, est.mu1, est.gap, est.iterations
     R = _rotation_matrix(q, single, est.rotation)
@@ -682,4 +744,5 @@ def _register_arrays(P, Q, w, scale, method) -> Registration:
         R, t, s, _quaternion_array(q, single),
         degeneracy=gap, iterations=iterations, method=method,
         centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w,
+        kernel=_kernel.kernel_name(),
     )

@@ -93,7 +93,11 @@ def test_help_imports_no_numpy_and_cli_choices_come_from_the_tables():
 
 def test_version():
     proc = run("--version", check_rc=0)
-    assert proc.stdout.strip() == f"rotorreg {rotorreg.__version__}"
+    from rotorreg.kernel import kernel_name
+
+    assert proc.stdout.strip() == f"rotorreg {rotorreg.__version__} (kernel: {kernel_name()})"
+    proc = subprocess.run([EXE, "--version"], capture_output=True, text=True, env={**os.environ, "ROTORREG_KERNEL": "numpy"})
+    assert proc.stdout.strip() == f"rotorreg {rotorreg.__version__} (kernel: numpy)"
 
 
 # --- align on real files -------------------------------------------------------------------------

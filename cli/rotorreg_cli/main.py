@@ -31,13 +31,24 @@ def _debug_requested(argv) -> bool:
     return "--debug" in argv or os.environ.get("ROTORREG_DEBUG", "") not in ("", "0")
 
 
+def _version(ctx, value):
+    if not value or ctx.resilient_parsing:
+        return
+    from rotorreg import __version__
+    from rotorreg.kernel import kernel_name
+
+    click.echo(f"rotorreg {__version__} (kernel: {kernel_name()})")
+    ctx.exit()
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
              epilog=EXIT_CODES)
-@click.version_option(package_name="rotorreg", prog_name="rotorreg", message="%(prog)s %(version)s")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=lambda c, p, v: _version(c, v),
+              help="Show the version and the estimator's kernel (compiled or numpy), then exit.")
 @click.option("--debug", is_flag=True, help="Show the full traceback on errors.")
 def cli(debug):
     """Rigidly align two scans whose points correspond, with the rotor estimator.

@@ -1,0 +1,35 @@
+# Build of the rotorreg distribution (meson-python): three pure Python packages and one C extension,
+# rotorreg._ckernel (the compiled core of the estimator; the numpy path runs where it is not built).
+project(
+  'rotorreg', 'c',
+  version: run_command(['rotorreg/_kernel/version.py'], check: true).stdout().strip(),
+  license: 'MIT',
+  meson_version: '>=1.1',
+  default_options: ['buildtype=release', 'b_ndebug=if-release', 'c_std=c99', 'warning_level=2'],
+)
+
+py = import('python').find_installation(pure: false)
+cc = meson.get_compiler('c')
+
+# numpy's C headers (a build requirement). Passed as -I: the .venv holding numpy may lie inside this tree.
+numpy_include = run_command(py, ['-c', 'import numpy; print(numpy.get_include())'], check: true).stdout().strip()
+
+# -ffp-contract=off: no fused multiply-add, so the estimator gives the numpy reference's bits on the same B;
+# -fopenmp-simd: the `omp simd` reductions of the moments loop vectorise (no OpenMP runtime is linked).
+kernel_args = cc.get_supported_arguments(['-ffp-contract=off', '-fopenmp-simd', '-fno-math-errno',
+                                          '-Wno-missing-field-initializers', '-Wno-unused-parameter'])
+
+py.extension_module(
+  '_ckernel',
+  'rotorreg/_kernel/kernel.c',
+  c_args: kernel_args + ['-I' + numpy_include],
+  dependencies: py.dependency(),
+  install: true,
+  subdir: 'rotorreg',
+)
+
+# The import packages, under these names only (no generic top-level `cli` or `data_synth`).
+pycache = ['__pycache__', 'io/__pycache__', 'batch/__pycache__']
+install_subdir('rotorreg', install_dir: py.get_install_dir(), exclude_directories: pycache + ['_kernel'])
+install_subdir('cli/rotorreg_cli', install_dir: py.get_install_dir(), exclude_directories: pycache)
+install_subdir('data_synth/rotorreg_synth', install_dir: py.get_install_dir(), exclude_directories: pycache)

@@ -1,0 +1,872 @@
+/* rotorreg._ckernel: the compiled core of the rotor estimator.
+ *
+ * The same algorithm as the numpy reference (rotorreg/rotor.py, rotorreg/registration.py), written once in C:
+ *   - moments: weighted sums, centroids, cross-covariance B = sum w p q^T, sums of squares, in one pass over the
+ *     data. The pass runs over blocks of BLK points: each block is copied (converted from float32, any strides)
+ *     into a small contiguous buffer, centred at its own mean with a residual correction (the corrected two-pass
+ *     algorithm inside the block, in cache), and the blocks are merged by Welford/Chan updates of their means
+ *     relative to the first block's mean. So no centre has to be guessed and no offset costs digits.
+ *   - the singularity-free rotor estimate (rotor_from_covariance), operation for operation as in rotor.py, so
+ *     that on the same B both give the same bits (contraction into FMA is off: see meson.build);
+ *   - the degeneracy g_H, rechecked with a Jacobi eigen-solver where polynomial roots lose accuracy;
+ *   - near-multiple top eigenvalues: the eigenvector from Jacobi; g_H < 1e-10: SVD-Kabsch (one-sided Jacobi);
+ *   - the loop over a batch, without the GIL.
+ * Equations: docs/method.md, paper eqs. 3.5, 5.3, 7.1, Algorithm 1.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
+
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+#define NEWTON_CAP 60
+#define EPS (DBL_EPSILON)
+#define SHIFT0 5.684341886080802e-14 /* 2^-44 */
+#define SHIFT_GROWTH 16.0
+#define SHIFT_TRIES 14
+#define INV_SQRT3 0.5773502691896258
+#define SQRT3 1.7320508075688772
+#define GAP_RECHECK 1e-4
+#define SVD_BELOW 1e-10
+#define BLK 256
+
+/* ---------------------------------------------------------------------------------------------------------- */
+/* moments                                                                                                    */
+
+typedef struct {
+    double b[9], spp, sqq, cp[3], cq[3], total;
+} moments_t;
+
+/* One problem's data: base pointers, strides in bytes (point, coordinate), element type. */
+typedef struct {
+    const char *p, *q, *w;
+    npy_intp sp0, sp1, sq0, sq1, sw;
+    int p32, q32, w32;
+    npy_intp n;
+} problem_t;
+
+static inline void load_block(const char *base, npy_intp s0, npy_intp s1, int f32, npy_intp start, npy_intp k,
+                              double *x0, double *x1, double *x2)
+{
+    const char *a = base + start * s0;
+    if (f32) {
+        for (npy_intp i = 0; i < k; i++, a += s0) {
+            x0[i] = *(const float *)a;
+            x1[i] = *(const float *)(a + s1);
+            x2[i] = *(const float *)(a + 2 * s1);
+        }
+    } else if (s0 == 3 * (npy_intp)sizeof(double) && s1 == (npy_intp)sizeof(double)) {
+        const double *d = (const double *)a;
+        for (npy_intp i = 0; i < k; i++) {
+            x0[i] = d[3 * i];
+            x1[i] = d[3 * i + 1];
+            x2[i] = d[3 * i + 2];
+        }
+    } else {
+        for (npy_intp i = 0; i < k; i++, a += s0) {
+            x0[i] = *(const double *)a;
+            x1[i] = *(const double *)(a + s1);
+            x2[i] = *(const double *)(a + 2 * s1);
+        }
+    }
+}
+
+static inline void load_weights(const problem_t *pr, npy_intp start, npy_intp k, double *w)
+{
+    const char *a = pr->w + start * pr->sw;
+    if (pr->w32) {
+        for (npy_intp i = 0; i < k; i++, a += pr->sw) w[i] = *(const float *)a;
+    } else {
+        for (npy_intp i = 0; i < k; i++, a += pr->sw) w[i] = *(const double *)a;
+    }
+}
+
+/* Moments of one block (contiguous columns), about its own mean, with a residual correction.
+ * Returns the block's weight; writes its mean as provisional mean (mp[0:3], mq[0:3]) plus residual mean
+ * (mp[3:6], mq[3:6]) and its centred moments (b, spp, sqq). */
+static double block_moments(npy_intp k, const double *x0, const double *x1, const double *x2, const double *y0,
+                            const double *y1, const double *y2, const double *w, int centre, double mp[6],
+                            double mq[6], double b[9], double *spp, double *sqq)
+{
+    double W = 0, s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0;
+    if (w) {
+#pragma omp simd reduction(+ : W, s0, s1, s2, t0, t1, t2)
+        for (npy_intp i = 0; i < k; i++) {
+            W += w[i];
+            s0 += w[i] * x0[i]; s1 += w[i] * x1[i]; s2 += w[i] * x2[i];
+            t0 += w[i] * y0[i]; t1 += w[i] * y1[i]; t2 += w[i] * y2[i];
+        }
+    } else {
+        W = (double)k;
+        if (centre) {
+#pragma omp simd reduction(+ : s0, s1, s2, t0, t1, t2)
+            for (npy_intp i = 0; i < k; i++) {
+                s0 += x0[i]; s1 += x1[i]; s2 += x2[i];
+                t0 += y0[i]; t1 += y1[i]; t2 += y2[i];
+            }
+        }
+    }
+    double a0 = 0, a1 = 0, a2 = 0, c0 = 0, c1 = 0, c2 = 0;
+    if (centre && W > 0) {
+        a0 = s0 / W; a1 = s1 / W; a2 = s2 / W;
+        c0 = t0 / W; c1 = t1 / W; c2 = t2 / W;
+    }
+    double r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
+    double b00 = 0, b01 = 0, b02 = 0, b10 = 0, b11 = 0, b12 = 0, b20 = 0, b21 = 0, b22 = 0, pp = 0, qq = 0;
+    if (w) {
+#pragma omp simd reduction(+ : r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
+        for (npy_intp i = 0; i < k; i++) {
+            double wi = w[i];
+            double p0 = x0[i] - a0, p1 = x1[i] - a1, p2 = x2[i] - a2;
+            double q0 = y0[i] - c0, q1 = y1[i] - c1, q2 = y2[i] - c2;
+            double v0 = wi * p0, v1 = wi * p1, v2 = wi * p2;
+            double z0 = wi * q0, z1 = wi * q1, z2 = wi * q2;
+            r0 += v0; r1 += v1; r2 += v2; u0 += z0; u1 += z1; u2 += z2;
+            b00 += v0 * q0; b01 += v0 * q1; b02 += v0 * q2;
+            b10 += v1 * q0; b11 += v1 * q1; b12 += v1 * q2;
+            b20 += v2 * q0; b21 += v2 * q1; b22 += v2 * q2;
+            pp += v0 * p0 + v1 * p1 + v2 * p2;
+            qq += z0 * q0 + z1 * q1 + z2 * q2;
+        }
+    } else {
+#pragma omp simd reduction(+ : r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
+        for (npy_intp i = 0; i < k; i++) {
+            double p0 = x0[i] - a0, p1 = x1[i] - a1, p2 = x2[i] - a2;
+            double q0 = y0[i] - c0, q1 = y1[i] - c1, q2 = y2[i] - c2;
+            r0 += p0; r1 += p1; r2 += p2; u0 += q0; u1 += q1; u2 += q2;
+            b00 += p0 * q0; b01 += p0 * q1; b02 += p0 * q2;
+            b10 += p1 * q0; b11 += p1 * q1; b12 += p1 * q2;
+            b20 += p2 * q0; b21 += p2 * q1; b22 += p2 * q2;
+            pp += p0 * p0 + p1 * p1 + p2 * p2;
+            qq += q0 * q0 + q1 * q1 + q2 * q2;
+        }
+    }
+    if (centre && W > 0) {
+        /* exact centroid = provisional mean + residual mean (corrected two-pass) */
+        r0 /= W; r1 /= W; r2 /= W; u0 /= W; u1 /= W; u2 /= W;
+        b00 -= W * r0 * u0; b01 -= W * r0 * u1; b02 -= W * r0 * u2;
+        b10 -= W * r1 * u0; b11 -= W * r1 * u1; b12 -= W * r1 * u2;
+        b20 -= W * r2 * u0; b21 -= W * r2 * u1; b22 -= W * r2 * u2;
+        pp -= W * (r0 * r0 + r1 * r1 + r2 * r2);
+        qq -= W * (u0 * u0 + u1 * u1 + u2 * u2);
+    } else {
+        r0 = r1 = r2 = u0 = u1 = u2 = 0.0;
+    }
+    /* the mean as provisional + residual, kept apart: their sum would round at the data's offset */
+    mp[0] = a0; mp[1] = a1; mp[2] = a2; mq[0] = c0; mq[1] = c1; mq[2] = c2;
+    mp[3] = r0; mp[4] = r1; mp[5] = r2; mq[3] = u0; mq[4] = u1; mq[5] = u2;
+    b[0] = b00; b[1] = b01; b[2] = b02; b[3] = b10; b[4] = b11; b[5] = b12; b[6] = b20; b[7] = b21; b[8] = b22;
+    *spp = pp;
+    *sqq = qq;
+    return W;
+}
+
+/* Neumaier's compensated sum: the block sums are added without a growing error. */
+static inline void kadd(double *s, double *c, double x)
+{
+    double t = *s + x;
+    if (fabs(*s) >= fabs(x)) *c += (*s - t) + x;
+    else *c += (x - t) + *s;
+    *s = t;
+}
+
+static void problem_moments(const problem_t *pr, int centre, moments_t *m)
+{
+    double buf[7 * BLK];
+    double *x0 = buf, *x1 = buf + BLK, *x2 = buf + 2 * BLK, *y0 = buf + 3 * BLK, *y1 = buf + 4 * BLK,
+           *y2 = buf + 5 * BLK, *w = pr->w ? buf + 6 * BLK : NULL;
+    double sum[11] = {0}, comp[11] = {0};
+    double W = 0.0, ref_p[3] = {0, 0, 0}, ref_q[3] = {0, 0, 0}, ep[3] = {0, 0, 0}, eq[3] = {0, 0, 0};
+    double between[11] = {0};
+    int first = 1;
+    for (npy_intp s = 0; s < pr->n; s += BLK) {
+        npy_intp k = pr->n - s < BLK ? pr->n - s : BLK;
+        load_block(pr->p, pr->sp0, pr->sp1, pr->p32, s, k, x0, x1, x2);
+        load_block(pr->q, pr->sq0, pr->sq1, pr->q32, s, k, y0, y1, y2);
+        if (w) load_weights(pr, s, k, w);
+        double mp[6], mq[6], b[9], spp, sqq;
+        double Wb = block_moments(k, x0, x1, x2, y0, y1, y2, w, centre, mp, mq, b, &spp, &sqq);
+        for (int i = 0; i < 9; i++) kadd(&sum[i], &comp[i], b[i]);
+        kadd(&sum[9], &comp[9], spp);
+        kadd(&sum[10], &comp[10], sqq);
+        if (!centre || !(Wb > 0)) {
+            W += Wb;
+            continue;
+        }
+        if (first) {        /* the first block's mean is the reference: the others are offsets from it */
+            memcpy(ref_p, mp, sizeof ref_p);
+            memcpy(ref_q, mq, sizeof ref_q);
+            memcpy(ep, mp + 3, sizeof ep);
+            memcpy(eq, mq + 3, sizeof eq);
+            W = Wb;
+            first = 0;
+            continue;
+        }
+        /* Welford/Chan: merge the block's mean (an offset from the reference) into the running mean */
+        double Wn = W + Wb, f = Wb / Wn, g = W * Wb / Wn, dp[3], dq[3];
+        for (int i = 0; i < 3; i++) {
+            dp[i] = ((mp[i] - ref_p[i]) + mp[i + 3]) - ep[i];
+            dq[i] = ((mq[i] - ref_q[i]) + mq[i + 3]) - eq[i];
+        }
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) between[3 * i + j] += g * dp[i] * dq[j];
+        between[9] += g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
+        between[10] += g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
+        for (int i = 0; i < 3; i++) {
+            ep[i] += f * dp[i];
+            eq[i] += f * dq[i];
+        }
+        W = Wn;
+    }
+    for (int i = 0; i < 9; i++) m->b[i] = (sum[i] + comp[i]) + between[i];
+    m->spp = (sum[9] + comp[9]) + between[9];
+    m->sqq = (sum[10] + comp[10]) + between[10];
+    for (int i = 0; i < 3; i++) {
+        m->cp[i] = ref_p[i] + ep[i];
+        m->cq[i] = ref_q[i] + eq[i];
+    }
+    m->total = W;
+}
+
+/* ---------------------------------------------------------------------------------------------------------- */
+/* the rotor estimator (rotorreg/rotor.py, scalar path, operation for operation)                              */
+
+typedef struct {
+    double q[4], mu1, gap;
+    int iterations, ok;
+} estimate_t;
+
+static void horn_matrix(const double *b, double *n)
+{
+    double bxx = b[0], bxy = b[1], bxz = b[2], byx = b[3], byy = b[4], byz = b[5], bzx = b[6], bzy = b[7], bzz = b[8];
+    n[0] = bxx + byy + bzz; n[1] = byz - bzy; n[2] = bzx - bxz; n[3] = bxy - byx;
+    n[4] = bxx - byy - bzz; n[5] = bxy + byx; n[6] = bzx + bxz;
+    n[7] = -bxx + byy - bzz; n[8] = byz + bzy;
+    n[9] = -bxx - byy + bzz;
+}
+
+static double det4_sym(const double *n)
+{
+    double n00 = n[0], n01 = n[1], n02 = n[2], n03 = n[3], n11 = n[4], n12 = n[5], n13 = n[6], n22 = n[7],
+           n23 = n[8], n33 = n[9];
+    double s0 = n00 * n11 - n01 * n01, s1 = n00 * n12 - n01 * n02, s2 = n00 * n13 - n01 * n03;
+    double s3 = n01 * n12 - n11 * n02, s4 = n01 * n13 - n11 * n03, s5 = n02 * n13 - n12 * n03;
+    double c5 = n22 * n33 - n23 * n23, c4 = n12 * n33 - n13 * n23, c3 = n12 * n23 - n13 * n22;
+    double c2 = n02 * n33 - n03 * n23, c1 = n02 * n23 - n03 * n22, c0 = n02 * n13 - n03 * n12;
+    return s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0;
+}
+
+/* Largest root of x^3 + a x^2 + b x + c (cubic) or x^4 + b x^2 + c x + d (quartic, a = 0), Newton from above. */
+static double newton_down(int quartic, double a, double b, double c, double d, double x, double tol, double lo,
+                          double *dp_out, int *its_out)
+{
+    int its = 0;
+    double dp = 0.0;
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        double p;
+        if (quartic) {
+            p = (((x + a) * x + b) * x + c) * x + d;
+            dp = ((4.0 * x + 3.0 * a) * x + 2.0 * b) * x + c;
+        } else {
+            p = ((x + a) * x + b) * x + c;
+            dp = (3.0 * x + 2.0 * a) * x + b;
+        }
+        if (!(dp > 0)) break;
+        double step = p / dp;
+        if (!(step > tol)) break;
+        x = x - step;
+        if (x < lo) x = lo;
+        its++;
+    }
+    if (dp_out) *dp_out = dp;
+    if (its_out) *its_out = its;
+    return x;
+}
+
+static int cholesky_inverse(const double *n, double mu, double shift, double *g)
+{
+    double n00 = n[0], n01 = n[1], n02 = n[2], n03 = n[3], n11 = n[4], n12 = n[5], n13 = n[6], n22 = n[7],
+           n23 = n[8], n33 = n[9];
+    double m = mu + shift;
+    double d0 = m - n00;
+    int ok = d0 > 0;
+    double l00 = sqrt(ok ? d0 : 1.0);
+    double l10 = -n01 / l00, l20 = -n02 / l00, l30 = -n03 / l00;
+    double d1 = m - n11 - l10 * l10;
+    ok = ok && (d1 > 0);
+    double l11 = sqrt(ok ? d1 : 1.0);
+    double l21 = (-n12 - l20 * l10) / l11;
+    double l31 = (-n13 - l30 * l10) / l11;
+    double d2 = m - n22 - l20 * l20 - l21 * l21;
+    ok = ok && (d2 > 0);
+    double l22 = sqrt(ok ? d2 : 1.0);
+    double l32 = (-n23 - l30 * l20 - l31 * l21) / l22;
+    double d3 = m - n33 - l30 * l30 - l31 * l31 - l32 * l32;
+    ok = ok && (d3 > 0);
+    double l33 = sqrt(ok ? d3 : 1.0);
+    double x00 = 1.0 / l00, x11 = 1.0 / l11, x22 = 1.0 / l22, x33 = 1.0 / l33;
+    double x10 = -l10 * x00 * x11;
+    double x21 = -l21 * x11 * x22;
+    double x32 = -l32 * x22 * x33;
+    double x20 = -(l20 * x00 + l21 * x10) * x22;
+    double x31 = -(l31 * x11 + l32 * x21) * x33;
+    double x30 = -(l30 * x00 + l31 * x10 + l32 * x20) * x33;
+    g[0] = x00 * x00 + x10 * x10 + x20 * x20 + x30 * x30;
+    g[1] = x10 * x11 + x20 * x21 + x30 * x31;
+    g[2] = x20 * x22 + x30 * x32;
+    g[3] = x30 * x33;
+    g[4] = x11 * x11 + x21 * x21 + x31 * x31;
+    g[5] = x21 * x22 + x31 * x32;
+    g[6] = x31 * x33;
+    g[7] = x22 * x22 + x32 * x32;
+    g[8] = x32 * x33;
+    g[9] = x33 * x33;
+    return ok;
+}
+
+static int top_eigenvector(const double *n, double mu, double fro, double *v)
+{
+    double delta = SHIFT0 * fro, shift = delta, g[10];
+    int ok = 0;
+    for (int t = 0; t < SHIFT_TRIES; t++) {
+        ok = cholesky_inverse(n, mu, shift, g);
+        if (ok) break;
+        shift = shift * SHIFT_GROWTH;
+    }
+    double m = mu + shift;
+    int done = !ok;
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        double tr = g[0] + g[4] + g[7] + g[9];
+        double step = tr != 0 ? 1.0 / tr : 0.0;
+        if (!((step > 2.0 * delta) && !done)) break;
+        double m_new = m - step, g_new[10];
+        int ok_new = cholesky_inverse(n, m_new, 0.0, g_new);
+        if (!ok_new) {
+            done = 1;
+            continue;
+        }
+        m = m_new;
+        memcpy(g, g_new, sizeof g);
+    }
+    (void)m;
+    double dg[4] = {g[0], g[4], g[7], g[9]};
+    int k = 0;
+    for (int i = 1; i < 4; i++)
+        if (dg[i] > dg[k]) k = i;
+    static const int col[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
+    double a = g[col[k][0]], b = g[col[k][1]], c = g[col[k][2]], d = g[col[k][3]];
+    double w = g[0] * a + g[1] * b + g[2] * c + g[3] * d;
+    double x = g[1] * a + g[4] * b + g[5] * c + g[6] * d;
+    double y = g[2] * a + g[5] * b + g[7] * c + g[8] * d;
+    double z = g[3] * a + g[6] * b + g[8] * c + g[9] * d;
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    double sign = w < 0 ? -1.0 : 1.0;
+    double s = sign / norm;
+    v[0] = w * s; v[1] = x * s; v[2] = y * s; v[3] = z * s;
+    return ok;
+}
+
+static double rayleigh(const double *n, const double *v)
+{
+    double w = v[0], x = v[1], y = v[2], z = v[3];
+    return (n[0] * w * w + n[4] * x * x + n[7] * y * y + n[9] * z * z
+            + 2.0 * (n[1] * w * x + n[2] * w * y + n[3] * w * z + n[5] * x * y + n[6] * x * z + n[8] * y * z));
+}
+
+/* Jacobi eigen-solver of a symmetric 4x4 matrix (10 upper entries): eigenvalues ascending, vectors as columns.
+ * Backward stable: exact to rounding even where eigenvalues are multiple. */
+static void jacobi4(const double *n, double lam[4], double V[4][4])
+{
+    double A[4][4];
+    static const int idx[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 4; j++) {
+            A[i][j] = n[idx[i][j]];
+            V[i][j] = i == j;
+        }
+    for (int sweep = 0; sweep < 50; sweep++) {
+        double off = 0, diag = 0;
+        for (int i = 0; i < 4; i++) {
+            diag += A[i][i] * A[i][i];
+            for (int j = i + 1; j < 4; j++) off += A[i][j] * A[i][j];
+        }
+        if (off == 0 || off <= 1e-40 * diag) break;
+        for (int p = 0; p < 3; p++)
+            for (int q = p + 1; q < 4; q++) {
+                double apq = A[p][q];
+                if (apq == 0) continue;
+                double theta = (A[q][q] - A[p][p]) / (2.0 * apq);
+                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                if (!isfinite(theta)) t = 0.5 / theta;     /* |theta| huge: t ~ 1/(2 theta) */
+                double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+                for (int k = 0; k < 4; k++) {          /* A <- J^T A J */
+                    double akp = A[k][p], akq = A[k][q];
+                    A[k][p] = c * akp - s * akq;
+                    A[k][q] = s * akp + c * akq;
+                }
+                for (int k = 0; k < 4; k++) {
+                    double apk = A[p][k], aqk = A[q][k];
+                    A[p][k] = c * apk - s * aqk;
+                    A[q][k] = s * apk + c * aqk;
+                }
+                A[p][q] = A[q][p] = 0.0;
+                for (int k = 0; k < 4; k++) {
+                    double vkp = V[k][p], vkq = V[k][q];
+                    V[k][p] = c * vkp - s * vkq;
+                    V[k][q] = s * vkp + c * vkq;
+                }
+            }
+    }
+    int order[4] = {0, 1, 2, 3};
+    for (int i = 1; i < 4; i++)
+        for (int j = i; j > 0 && A[order[j]][order[j]] < A[order[j - 1]][order[j - 1]]; j--) {
+            int t = order[j]; order[j] = order[j - 1]; order[j - 1] = t;
+        }
+    double W[4][4];
+    for (int i = 0; i < 4; i++) {
+        lam[i] = A[order[i]][order[i]];
+        for (int k = 0; k < 4; k++) W[k][i] = V[k][order[i]];
+    }
+    memcpy(V, W, sizeof W);
+}
+
+static double gap_of(double mu1, double mu2)
+{
+    double g = mu1 > 0 ? (mu1 - mu2) / mu1 : 0.0;
+    if (!(g > 0)) g = 0.0;
+    if (g > 4.0 / 3.0) g = 4.0 / 3.0;
+    return g;
+}
+
+static void matrix_to_quaternion(const double *R, double *q)
+{
+    /* Shepperd's method: the largest of the four squared components first */
+    double t = R[0] + R[4] + R[8];
+    double d[4] = {t, R[0], R[4], R[8]};
+    int k = 0;
+    for (int i = 1; i < 4; i++)
+        if (d[i] > d[k]) k = i;
+    double w, x, y, z;
+    if (k == 0) {
+        double r = sqrt(1.0 + t), s = 0.5 / r;
+        w = 0.5 * r; x = (R[7] - R[5]) * s; y = (R[2] - R[6]) * s; z = (R[3] - R[1]) * s;
+    } else if (k == 1) {
+        double r = sqrt(1.0 + R[0] - R[4] - R[8]), s = 0.5 / r;
+        x = 0.5 * r; w = (R[7] - R[5]) * s; y = (R[1] + R[3]) * s; z = (R[2] + R[6]) * s;
+    } else if (k == 2) {
+        double r = sqrt(1.0 - R[0] + R[4] - R[8]), s = 0.5 / r;
+        y = 0.5 * r; w = (R[2] - R[6]) * s; x = (R[1] + R[3]) * s; z = (R[5] + R[7]) * s;
+    } else {
+        double r = sqrt(1.0 - R[0] - R[4] + R[8]), s = 0.5 / r;
+        z = 0.5 * r; w = (R[3] - R[1]) * s; x = (R[2] + R[6]) * s; y = (R[5] + R[7]) * s;
+    }
+    double norm = sqrt(w * w + x * x + y * y + z * z), sg = (w < 0 ? -1.0 : 1.0) / norm;
+    q[0] = w * sg; q[1] = x * sg; q[2] = y * sg; q[3] = z * sg;
+}
+
+/* Kabsch by a one-sided Jacobi SVD of B (3x3, row-major): R = V diag(1, 1, d) U^T maximises tr(R B). */
+static void svd_rotation(const double *b, double *R)
+{
+    double A[3][3], V[3][3];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            A[i][j] = b[3 * i + j];
+            V[i][j] = i == j;
+        }
+    for (int sweep = 0; sweep < 60; sweep++) {   /* orthogonalise the columns of A = B V */
+        int rotated = 0;
+        for (int p = 0; p < 2; p++)
+            for (int q = p + 1; q < 3; q++) {
+                double alpha = 0, beta = 0, gamma = 0;
+                for (int k = 0; k < 3; k++) {
+                    alpha += A[k][p] * A[k][p];
+                    beta += A[k][q] * A[k][q];
+                    gamma += A[k][p] * A[k][q];
+                }
+                if (gamma == 0 || fabs(gamma) <= 1e-17 * sqrt(alpha * beta)) continue;
+                rotated = 1;
+                double zeta = (beta - alpha) / (2.0 * gamma);
+                double t = (zeta >= 0 ? 1.0 : -1.0) / (fabs(zeta) + sqrt(1.0 + zeta * zeta));
+                if (!isfinite(zeta)) t = 0.5 / zeta;
+                double c = 1.0 / sqrt(1.0 + t * t), s = c * t;
+                for (int k = 0; k < 3; k++) {
+                    double ap = A[k][p], aq = A[k][q];
+                    A[k][p] = c * ap - s * aq;
+                    A[k][q] = s * ap + c * aq;
+                    double vp = V[k][p], vq = V[k][q];
+                    V[k][p] = c * vp - s * vq;
+                    V[k][q] = s * vp + c * vq;
+                }
+            }
+        if (!rotated) break;
+    }
+    double sv[3];
+    int order[3] = {0, 1, 2};
+    for (int j = 0; j < 3; j++) sv[j] = sqrt(A[0][j] * A[0][j] + A[1][j] * A[1][j] + A[2][j] * A[2][j]);
+    for (int i = 1; i < 3; i++)
+        for (int j = i; j > 0 && sv[order[j]] > sv[order[j - 1]]; j--) {
+            int t = order[j]; order[j] = order[j - 1]; order[j - 1] = t;
+        }
+    double U[3][3], Vs[3][3];   /* columns in descending singular value order */
+    for (int j = 0; j < 3; j++) {
+        int o = order[j];
+        for (int k = 0; k < 3; k++) {
+            Vs[k][j] = V[k][o];
+            U[k][j] = sv[o] > 0 ? A[k][o] / sv[o] : 0.0;
+        }
+    }
+    /* U = [u1, u2, u1 x u2] orthonormal by construction: u2 is the second column made orthogonal to u1, or
+     * any unit vector orthogonal to u1 where it vanishes (rank-deficient B: collinear or coincident points) */
+    if (!(sv[order[0]] > 0)) {
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) U[i][j] = i == j;
+    } else {
+        double dot = U[0][0] * U[0][1] + U[1][0] * U[1][1] + U[2][0] * U[2][1], u[3];
+        for (int k = 0; k < 3; k++) u[k] = U[k][1] - dot * U[k][0];
+        double nu = sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+        if (!(nu > 0.5)) {   /* u2 is rounding noise: take the axis least aligned with u1, crossed with u1 */
+            int m = fabs(U[0][0]) <= fabs(U[1][0]) ? (fabs(U[0][0]) <= fabs(U[2][0]) ? 0 : 2)
+                                                   : (fabs(U[1][0]) <= fabs(U[2][0]) ? 1 : 2);
+            double e[3] = {0, 0, 0};
+            e[m] = 1.0;
+            u[0] = U[1][0] * e[2] - U[2][0] * e[1];
+            u[1] = U[2][0] * e[0] - U[0][0] * e[2];
+            u[2] = U[0][0] * e[1] - U[1][0] * e[0];
+            nu = sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+        }
+        for (int k = 0; k < 3; k++) U[k][1] = u[k] / nu;
+        U[0][2] = U[1][0] * U[2][1] - U[2][0] * U[1][1];
+        U[1][2] = U[2][0] * U[0][1] - U[0][0] * U[2][1];
+        U[2][2] = U[0][0] * U[1][1] - U[1][0] * U[0][1];
+    }
+    double detV = Vs[0][0] * (Vs[1][1] * Vs[2][2] - Vs[1][2] * Vs[2][1])
+                  - Vs[0][1] * (Vs[1][0] * Vs[2][2] - Vs[1][2] * Vs[2][0])
+                  + Vs[0][2] * (Vs[1][0] * Vs[2][1] - Vs[1][1] * Vs[2][0]);
+    double d = detV < 0 ? -1.0 : 1.0;   /* det U = +1 */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            R[3 * i + j] = Vs[i][0] * U[j][0] + Vs[i][1] * U[j][1] + d * Vs[i][2] * U[j][2];
+}
+
+/* rotor_from_covariance (rotor.py). bound < 0: none. */
+static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
+{
+    double m = 0.0;
+    int finite = 1;
+    for (int i = 0; i < 9; i++) {
+        double a = fabs(b_in[i]);
+        if (a > m) m = a;
+        finite &= isfinite(b_in[i]) != 0;
+    }
+    out->iterations = 0;
+    if (m == 0 && finite) {
+        out->q[0] = 1.0; out->q[1] = out->q[2] = out->q[3] = 0.0;
+        out->mu1 = 0.0; out->gap = 0.0; out->ok = 1;
+        return;
+    }
+    int e;
+    frexp(m, &e);
+    double scale = ldexp(1.0, -e), b[9], n[10];
+    for (int i = 0; i < 9; i++) b[i] = b_in[i] * scale;
+    horn_matrix(b, n);
+    double fro2 = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
+                   + b[6] * b[6] + b[7] * b[7] + b[8] * b[8]);
+    double det_b = (b[0] * (b[4] * b[8] - b[5] * b[7]) - b[1] * (b[3] * b[8] - b[5] * b[6])
+                    + b[2] * (b[3] * b[7] - b[4] * b[6]));
+    double c2 = -2.0 * fro2, c1 = -8.0 * det_b, c0 = det4_sym(n);
+    double fro = sqrt(fro2);
+    double mu = SQRT3 * fro;
+    if (bound >= 0) {
+        double hs = ldexp(bound, -e);
+        if (hs < mu) mu = hs;
+    }
+    double tol = 4.0 * EPS * fro;
+    int its;
+    mu = newton_down(1, 0.0, c2, c1, c0, mu, tol, INV_SQRT3 * fro, NULL, &its);
+    double v[4];
+    int ok = top_eigenvector(n, mu, fro, v);
+    double mu1 = rayleigh(n, v);
+    /* mu2 from the deflated cubic (rotor.py _second_root) */
+    double a1 = c2 + mu1 * mu1;
+    double spread = (2.0 / 3.0) * (-2.0 * c2 - mu1 * mu1 - mu1 * mu1 / 3.0);
+    double start = -mu1 / 3.0 + sqrt(spread < 0.0 ? 0.0 : spread);
+    if (!(start < mu1)) start = mu1;
+    double dq2;
+    double nu = newton_down(0, mu1, a1, c1 + mu1 * a1, 0.0, start, tol, -mu1 / 3.0, &dq2, NULL);
+    double mu2 = (-mu1 / 3.0 > nu) ? -mu1 / 3.0 : nu;
+    double dp1 = (4.0 * mu1 * mu1 + 2.0 * c2) * mu1 + c1;
+    double mu1_2 = mu1 * mu1;
+    double gap = mu1 > 0 ? (mu1 - mu2) / mu1 : 0.0;
+    if (finite && (gap < GAP_RECHECK || dp1 < GAP_RECHECK * GAP_RECHECK * mu1_2 * mu1 || dq2 < GAP_RECHECK * mu1_2
+                   || !ok)) {
+        double lam[4], V[4][4];
+        jacobi4(n, lam, V);
+        gap = gap_of(lam[3], lam[2]);
+        if (gap < GAP_RECHECK || !ok) {
+            /* near-multiple top eigenvalues: the inverse iteration above may stop short of separating v1
+             * from v2; take the backward-stable eigenvector instead (or SVD-Kabsch where g_H says the data
+             * determine no rotation, whose B may carry what N(B)'s sums have rounded away) */
+            if (gap < SVD_BELOW) {
+                double R[9];
+                svd_rotation(b, R);
+                matrix_to_quaternion(R, v);
+            } else {
+                double sg = V[0][3] < 0 ? -1.0 : 1.0;
+                double nv = sqrt(V[0][3] * V[0][3] + V[1][3] * V[1][3] + V[2][3] * V[2][3] + V[3][3] * V[3][3]);
+                for (int i = 0; i < 4; i++) v[i] = V[i][3] * sg / nv;
+            }
+            mu1 = rayleigh(n, v);
+            ok = 1;
+        }
+    }
+    memcpy(out->q, v, sizeof v);
+    out->mu1 = ldexp(mu1, e);
+    out->gap = gap;
+    out->iterations = its;
+    out->ok = ok;
+}
+
+static void rotation_entries(const double *q, double *R)
+{
+    /* transform.rotation_entries: the rotation matrix of a unit quaternion (w, x, y, z) */
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    double xx = x * x, yy = y * y, zz = z * z, xy = x * y, xz = x * z, yz = y * z, wx = w * x, wy = w * y,
+           wz = w * z;
+    R[0] = 1.0 - 2.0 * (yy + zz); R[1] = 2.0 * (xy - wz); R[2] = 2.0 * (xz + wy);
+    R[3] = 2.0 * (xy + wz); R[4] = 1.0 - 2.0 * (xx + zz); R[5] = 2.0 * (yz - wx);
+    R[6] = 2.0 * (xz - wy); R[7] = 2.0 * (yz + wx); R[8] = 1.0 - 2.0 * (xx + yy);
+}
+
+/* ---------------------------------------------------------------------------------------------------------- */
+/* Python bindings                                                                                            */
+
+/* Layout of one problem's output row (the Python side reads it by these offsets, rotorreg/kernel.py). */
+enum { O_B = 0, O_SPP = 9, O_SQQ = 10, O_CP = 11, O_CQ = 14, O_TOTAL = 17, O_Q = 18, O_MU1 = 22, O_GAP = 23,
+       O_ITS = 24, O_OK = 25, O_R = 26, O_WIDTH = 35 };
+
+static int is_real(PyArrayObject *a)
+{
+    int t = PyArray_TYPE(a);
+    return t == NPY_DOUBLE || t == NPY_FLOAT;
+}
+
+/* a float64 or float32 array as it is (any strides), else a float64 copy */
+static PyArrayObject *as_real(PyObject *o)
+{
+    if (PyArray_Check(o) && is_real((PyArrayObject *)o) && PyArray_ISNOTSWAPPED((PyArrayObject *)o)) {
+        Py_INCREF(o);
+        return (PyArrayObject *)o;
+    }
+    return (PyArrayObject *)PyArray_FROMANY(o, NPY_DOUBLE, 0, 0, NPY_ARRAY_ALIGNED);
+}
+
+/* Iterate problems of a (..., N, 3) pair with optional (..., N) weights: offsets of problem `i` (C order of the
+ * batch shape). */
+static void problem_at(PyArrayObject *P, PyArrayObject *Q, PyArrayObject *W, int nb, npy_intp i, problem_t *pr)
+{
+    const npy_intp *shape = PyArray_DIMS(P);
+    const char *p = PyArray_BYTES(P), *q = PyArray_BYTES(Q), *w = W ? PyArray_BYTES(W) : NULL;
+    int wnd = W ? PyArray_NDIM(W) : 0;
+    for (int d = nb - 1; d >= 0; d--) {
+        npy_intp k = i % shape[d];
+        i /= shape[d];
+        p += k * PyArray_STRIDE(P, d);
+        q += k * PyArray_STRIDE(Q, d);
+        if (W && wnd > 1) w += k * PyArray_STRIDE(W, d - (nb - (wnd - 1)));
+    }
+    pr->p = p; pr->q = q; pr->w = w;
+    pr->sp0 = PyArray_STRIDE(P, nb); pr->sp1 = PyArray_STRIDE(P, nb + 1);
+    pr->sq0 = PyArray_STRIDE(Q, nb); pr->sq1 = PyArray_STRIDE(Q, nb + 1);
+    pr->sw = W ? PyArray_STRIDE(W, wnd - 1) : 0;
+    pr->p32 = PyArray_TYPE(P) == NPY_FLOAT;
+    pr->q32 = PyArray_TYPE(Q) == NPY_FLOAT;
+    pr->w32 = W ? PyArray_TYPE(W) == NPY_FLOAT : 0;
+    pr->n = shape[nb];
+}
+
+static void solve_one(const problem_t *pr, int centre, int estimate, double *row)
+{
+    moments_t m;
+    problem_moments(pr, centre, &m);
+    memcpy(row + O_B, m.b, sizeof m.b);
+    row[O_SPP] = m.spp;
+    row[O_SQQ] = m.sqq;
+    memcpy(row + O_CP, m.cp, sizeof m.cp);
+    memcpy(row + O_CQ, m.cq, sizeof m.cq);
+    row[O_TOTAL] = m.total;
+    if (!estimate) return;
+    estimate_t e;
+    /* Cauchy-Schwarz: mu1 <= sqrt(Spp Sqq) (estimators._rotor) */
+    rotor_estimate(m.b, sqrt(m.spp) * sqrt(m.sqq), &e);
+    memcpy(row + O_Q, e.q, sizeof e.q);
+    row[O_MU1] = e.mu1;
+    row[O_GAP] = e.gap;
+    row[O_ITS] = e.iterations;
+    row[O_OK] = e.ok;
+    rotation_entries(e.q, row + O_R);
+}
+
+static const char solve_doc[] =
+    "solve(P, Q, W, centre, estimate) -> (..., 35) float64 array\n\n"
+    "Moments (and, if `estimate`, the rotor estimate) of every problem of (..., N, 3) arrays P, Q (float32 or\n"
+    "float64, any strides) with optional (N,) or (..., N) weights W (or None). Shapes must already be valid.\n"
+    "Each row: B (9), Spp, Sqq, centroid of P (3), of Q (3), total weight, quaternion (4), mu1, g_H,\n"
+    "iterations, ok, R (9 row-major).";
+
+static PyObject *py_solve(PyObject *self, PyObject *args)
+{
+    PyObject *po, *qo, *wo;
+    int centre, estimate;
+    if (!PyArg_ParseTuple(args, "OOOpp", &po, &qo, &wo, &centre, &estimate)) return NULL;
+    PyArrayObject *P = as_real(po), *Q = NULL, *W = NULL, *out = NULL;
+    if (!P) return NULL;
+    Q = as_real(qo);
+    if (!Q) goto fail;
+    if (wo != Py_None && !(W = as_real(wo))) goto fail;
+    int nd = PyArray_NDIM(P);
+    if (nd < 2 || PyArray_NDIM(Q) != nd || PyArray_DIM(P, nd - 1) != 3 ||
+        !PyArray_CompareLists(PyArray_DIMS(P), PyArray_DIMS(Q), nd)) {
+        PyErr_SetString(PyExc_ValueError, "solve: P and Q must have one shape (..., N, 3)");
+        goto fail;
+    }
+    if (W) {
+        int wnd = PyArray_NDIM(W);
+        if (wnd < 1 || wnd > nd - 1 || !PyArray_CompareLists(PyArray_DIMS(W), PyArray_DIMS(P) + (nd - 1 - wnd), wnd)
+            || (wnd > 1 && wnd != nd - 1)) {
+            PyErr_SetString(PyExc_ValueError, "solve: W must have shape (N,) or (..., N)");
+            goto fail;
+        }
+    }
+    npy_intp dims[NPY_MAXDIMS];
+    npy_intp count = 1;
+    for (int d = 0; d < nd - 2; d++) {
+        dims[d] = PyArray_DIM(P, d);
+        count *= dims[d];
+    }
+    dims[nd - 2] = O_WIDTH;
+    out = (PyArrayObject *)PyArray_SimpleNew(nd - 1, dims, NPY_DOUBLE);
+    if (!out) goto fail;
+    double *rows = (double *)PyArray_DATA(out);
+    int nb = nd - 2;
+    npy_intp n = PyArray_DIM(P, nd - 2);
+    if (count * n > 4096) {
+        Py_BEGIN_ALLOW_THREADS
+        for (npy_intp i = 0; i < count; i++) {
+            problem_t pr;
+            problem_at(P, Q, W, nb, i, &pr);
+            solve_one(&pr, centre, estimate, rows + i * O_WIDTH);
+        }
+        Py_END_ALLOW_THREADS
+    } else {
+        for (npy_intp i = 0; i < count; i++) {
+            problem_t pr;
+            problem_at(P, Q, W, nb, i, &pr);
+            solve_one(&pr, centre, estimate, rows + i * O_WIDTH);
+        }
+    }
+    Py_DECREF(P);
+    Py_DECREF(Q);
+    Py_XDECREF(W);
+    return (PyObject *)out;
+fail:
+    Py_XDECREF(P);
+    Py_XDECREF(Q);
+    Py_XDECREF(W);
+    Py_XDECREF(out);
+    return NULL;
+}
+
+static const char rotor_doc[] =
+    "rotor(b, bound) -> (q0, q1, q2, q3, mu1, gap, iterations, ok)\n\n"
+    "rotor_from_covariance on one 9-tuple b (bound < 0: none).";
+
+static PyObject *py_rotor(PyObject *self, PyObject *args)
+{
+    double b[9], bound;
+    if (!PyArg_ParseTuple(args, "(ddddddddd)d", b, b + 1, b + 2, b + 3, b + 4, b + 5, b + 6, b + 7, b + 8, &bound))
+        return NULL;
+    estimate_t e;
+    rotor_estimate(b, bound, &e);
+    return Py_BuildValue("ddddddii", e.q[0], e.q[1], e.q[2], e.q[3], e.mu1, e.gap, e.iterations, e.ok);
+}
+
+/* The register() fast path for one small float64 problem without weights: validation of what the C side can
+ * check, moments, estimate and transform in one call. Returns None when the general path must run (wrong
+ * type/shape/dtype, N = 0, NaN/Inf, sums out of range): that path then gives the error or the rescaled answer. */
+static const char register_doc[] =
+    "register_single(P, Q, scale) -> None or (R, t, s, q, gap, iterations, cp, cq, mu1, spp)";
+
+static PyObject *py_register_single(PyObject *self, PyObject *args)
+{
+    PyObject *po, *qo;
+    int scale;
+    if (!PyArg_ParseTuple(args, "OOp", &po, &qo, &scale)) return NULL;
+    if (!PyArray_CheckExact(po) || !PyArray_CheckExact(qo)) Py_RETURN_NONE;
+    PyArrayObject *P = (PyArrayObject *)po, *Q = (PyArrayObject *)qo;
+    if (PyArray_NDIM(P) != 2 || PyArray_NDIM(Q) != 2 || PyArray_TYPE(P) != NPY_DOUBLE
+        || PyArray_TYPE(Q) != NPY_DOUBLE || PyArray_DIM(P, 1) != 3 || PyArray_DIM(Q, 1) != 3
+        || PyArray_DIM(P, 0) != PyArray_DIM(Q, 0) || PyArray_DIM(P, 0) == 0 || !PyArray_ISNOTSWAPPED(P)
+        || !PyArray_ISNOTSWAPPED(Q) || !PyArray_ISALIGNED(P) || !PyArray_ISALIGNED(Q))
+        Py_RETURN_NONE;
+    problem_t pr;
+    problem_at(P, Q, NULL, 0, 0, &pr);
+    double row[O_WIDTH];
+    if (pr.n > 4096) {
+        Py_BEGIN_ALLOW_THREADS
+        solve_one(&pr, 1, 1, row);
+        Py_END_ALLOW_THREADS
+    } else {
+        solve_one(&pr, 1, 1, row);
+    }
+    double chk = row[O_SPP] + row[O_SQQ];
+    for (int i = 0; i < 9; i++) chk += row[O_B + i];
+    for (int i = 0; i < 6; i++) chk += row[O_CP + i];
+    static const double HUGE_ = 8.452712498170644e+270, TINY_ = 1.1830521861667747e-271;   /* 2^900, 2^-900 */
+    if (!isfinite(chk) || row[O_SPP] < TINY_ || row[O_SPP] > HUGE_ || row[O_SQQ] < TINY_ || row[O_SQQ] > HUGE_
+        || !row[O_OK])
+        Py_RETURN_NONE;
+    double s = 1.0;
+    if (scale) s = row[O_SPP] > 0 ? row[O_MU1] / row[O_SPP] : 1.0;
+    npy_intp d33[2] = {3, 3}, d3 = 3, d4 = 4;
+    PyArrayObject *R = (PyArrayObject *)PyArray_SimpleNew(2, d33, NPY_DOUBLE);
+    PyArrayObject *t = (PyArrayObject *)PyArray_SimpleNew(1, &d3, NPY_DOUBLE);
+    PyArrayObject *q = (PyArrayObject *)PyArray_SimpleNew(1, &d4, NPY_DOUBLE);
+    PyArrayObject *cp = (PyArrayObject *)PyArray_SimpleNew(1, &d3, NPY_DOUBLE);
+    PyArrayObject *cq = (PyArrayObject *)PyArray_SimpleNew(1, &d3, NPY_DOUBLE);
+    if (!R || !t || !q || !cp || !cq) {
+        Py_XDECREF(R); Py_XDECREF(t); Py_XDECREF(q); Py_XDECREF(cp); Py_XDECREF(cq);
+        return NULL;
+    }
+    double *r = PyArray_DATA(R), *tt = PyArray_DATA(t);
+    memcpy(r, row + O_R, 9 * sizeof(double));
+    memcpy(PyArray_DATA(q), row + O_Q, 4 * sizeof(double));
+    memcpy(PyArray_DATA(cp), row + O_CP, 3 * sizeof(double));
+    memcpy(PyArray_DATA(cq), row + O_CQ, 3 * sizeof(double));
+    const double *c = row + O_CP, *d = row + O_CQ;
+    for (int i = 0; i < 3; i++) tt[i] = d[i] - s * (r[3 * i] * c[0] + r[3 * i + 1] * c[1] + r[3 * i + 2] * c[2]);
+    return Py_BuildValue("NNdNdiNNdd", R, t, s, q, row[O_GAP], (int)row[O_ITS], cp, cq, row[O_MU1], row[O_SPP]);
+}
+
+static PyMethodDef methods[] = {
+    {"solve", py_solve, METH_VARARGS, solve_doc},
+    {"rotor", py_rotor, METH_VARARGS, rotor_doc},
+    {"register_single", py_register_single, METH_VARARGS, register_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernel",
+                                    "The compiled core of rotorreg's rotor estimator (see rotorreg/kernel.py).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__ckernel(void)
+{
+    import_array();
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    PyModule_AddIntConstant(m, "WIDTH", O_WIDTH);
+    PyModule_AddIntConstant(m, "BLOCK", BLK);
+    return m;
+}

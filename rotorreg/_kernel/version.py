@@ -1,0 +1,8 @@
+#!/usr/bin/env python3
+"""Print rotorreg's version (``__version__`` in rotorreg/__init__.py) for meson.build's project()."""
+
+import pathlib
+import re
+
+text = (pathlib.Path(__file__).resolve().parents[1] / "__init__.py").read_text(encoding="utf-8")
+print(re.search(r'^__version__ = "([^"]+)"', text, re.M).group(1))
