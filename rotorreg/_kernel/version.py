@@ -3,6 +3,7 @@
 
 import pathlib
 import re
+import sys
 
 text = (pathlib.Path(__file__).resolve().parents[1] / "__init__.py").read_text(encoding="utf-8")
-print(re.search(r'^__version__ = "([^"]+)"', text, re.M).group(1))
+sys.stdout.write(re.search(r'^__version__ = "([^"]+)"', text, re.M).group(1) + "\n")
