@@ -118,8 +118,8 @@ def _small_gram(P, Q, w, centre):
 
     The data are copied once into a ``(6, N)`` array: in that layout numpy's reductions and
     broadcasting run over long contiguous rows, several times faster than over ``(N, 6)``.
-    Unweighted centroids come from numpy's pairwise row sums (accurate to a few ulps); weighted ones
-    from a dot product, refined by the residual mean of the centred rows.
+    Centroids come from numpy's pairwise row sums (weighted: a dot product), refined by the residual mean
+    of the centred rows (the corrected two-pass algorithm), on every path alike.
     """
     n = P.shape[0]
     X = np.empty((6, n))
@@ -131,7 +131,9 @@ def _small_gram(P, Q, w, centre):
         if centre:
             c = X.sum(axis=1) / total
             X -= c[:, None]
-            cs = c.tolist()
+            r = X.sum(axis=1) / total
+            X -= r[:, None]
+            cs = (c + r).tolist()
         G = (X @ X.T).tolist()
     else:
         total = float(w.sum())
@@ -156,13 +158,17 @@ def _moments_single(P, Q, w, centre):
         if sums is not None:
             m.cp, m.cq = np.array(sums[:3]), np.array(sums[3:])
         return m
-    # Large N: one pass over cache-sized chunks of the flat (3N,) arrays, shifted by a provisional centre
-    # (the mean of a strided sample) into reused buffers, with strided BLAS dot products. Fresh (N, 3)
-    # temporaries (page faults), (N, 3) broadcasting and small-by-long gemm are several times slower.
+    # Large N: a pass over cache-sized chunks of the flat (3N,) arrays, shifted by a provisional centre
+    # (the plain mean: a strided sample's can miss a far subset and cost digits) into reused buffers, with
+    # strided BLAS dot products; the residual mean corrects the centre. Fresh (N, 3) temporaries (page
+    # faults), (N, 3) broadcasting and small-by-long gemm are several times slower.
     m.total = float(n) if w is None else float(w.sum())
-    step = max(1, n // 1024)
-    c0 = P[::step].mean(axis=0) if centre else np.zeros(3)
-    d0 = Q[::step].mean(axis=0) if centre else np.zeros(3)
+    if not centre:
+        c0 = d0 = np.zeros(3)
+    elif w is None:
+        c0, d0 = P.mean(axis=0), Q.mean(axis=0)
+    else:
+        c0, d0 = (w @ P) / m.total, (w @ Q) / m.total
     Pf, Qf = P.reshape(-1), Q.reshape(-1)
     size = min(n, _CHUNK)
     tp, tq = np.tile(c0, size), np.tile(d0, size)
@@ -204,22 +210,24 @@ def _moments_single(P, Q, w, centre):
 def _moments_batch(P, Q, w, centre):
     m = _Moments()
     m.exp_p = m.exp_q = 0
+    def mean(A):
+        if w is None:
+            return A.mean(axis=-2)
+        return np.einsum("...n,...nk->...k", w, A) / m.total[..., None]
+
+    m.total = np.full(P.shape[:-2], float(P.shape[-2])) if w is None else w.sum(axis=-1)
+    if centre:      # the mean, refined by the residual mean of the centred points (corrected two-pass)
+        c, d = mean(P), mean(Q)
+        P = P - c[..., None, :]
+        Q = Q - d[..., None, :]
+        r, u = mean(P), mean(Q)
+        P -= r[..., None, :]
+        Q -= u[..., None, :]
+        m.cp, m.cq = c + r, d + u
     if w is None:
-        m.total = np.full(P.shape[:-2], float(P.shape[-2]))
-        if centre:
-            m.cp = P.mean(axis=-2)
-            m.cq = Q.mean(axis=-2)
-            P = P - m.cp[..., None, :]
-            Q = Q - m.cq[..., None, :]
         Qw = Q
         ww = 1.0
     else:
-        m.total = w.sum(axis=-1)
-        if centre:
-            m.cp = np.einsum("...n,...nk->...k", w, P) / m.total[..., None]
-            m.cq = np.einsum("...n,...nk->...k", w, Q) / m.total[..., None]
-            P = P - m.cp[..., None, :]
-            Q = Q - m.cq[..., None, :]
         Qw = Q * w[..., None]
         ww = w
     B = np.swapaxes(P, -1, -2) @ Qw

@@ -27,6 +27,8 @@ _SHIFT_TRIES = 14           # 2⁻⁴⁴·16¹³ = 256: the last shift is above 
 _INV_SQRT3 = 0.5773502691896258
 #: Below this gap the deflated-cubic estimate of g_H is replaced by symmetric eigenvalues.
 _GAP_RECHECK = 1e-4
+#: Below this g_H (the data determine no rotation) the rotor comes from SVD-Kabsch of B.
+_SVD_BELOW = 1e-10
 #: Batches are processed in chunks of this many problems (cache-sized temporaries).
 _BATCH_CHUNK = 32768
 
@@ -348,18 +350,47 @@ def _second_root(c2, c1, mu1, tol, ops):
     return (max(nu, -mu1 / 3.0) if ops is _ScalarOps else np.maximum(nu, -mu1 / 3.0)), dq
 
 
-def _gap_from_eigenvalues(n_entries) -> np.ndarray:
-    """g_H from symmetric eigenvalues (backward stable: exact to ε even for multiple eigenvalues)."""
+def _horn_array(n_entries) -> np.ndarray:
     n00, n01, n02, n03, n11, n12, n13, n22, n23, n33 = (np.asarray(v, dtype=np.float64) for v in n_entries)
-    N = np.stack([
+    return np.stack([
         np.stack([n00, n01, n02, n03], -1), np.stack([n01, n11, n12, n13], -1),
         np.stack([n02, n12, n22, n23], -1), np.stack([n03, n13, n23, n33], -1),
     ], -2)
-    lam = np.linalg.eigvalsh(N)
+
+
+def _gap_of(lam) -> np.ndarray:
     mu1, mu2 = lam[..., 3], lam[..., 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         g = np.where(mu1 > 0, (mu1 - mu2) / np.where(mu1 > 0, mu1, 1.0), 0.0)
     return np.clip(g, 0.0, 4.0 / 3.0)
+
+
+def _gap_from_eigenvalues(n_entries) -> np.ndarray:
+    """g_H from symmetric eigenvalues (backward stable: exact to ε even for multiple eigenvalues)."""
+    return _gap_of(np.linalg.eigvalsh(_horn_array(n_entries)))
+
+
+def _eigen_fallback(b, n_entries):
+    """g_H and the rotor from a backward-stable symmetric eigen-solver, where polynomial roots lose accuracy.
+
+    For near-multiple top eigenvalues (g_H < 1e-4) the inverse iteration of ``_top_eigenvector`` can stop
+    before it separates v1 from v2 (Newton converges only linearly at a multiple root), so the vector comes
+    from ``numpy.linalg.eigh`` instead (error ≈ ε/g_H); where g_H < 1e-10 (the data determine no rotation),
+    from SVD-Kabsch of ``B`` itself, which keeps what the sums of ``N(B)`` round away (a far point dominating
+    B). Returns ``(gap, quaternion array (..., 4) or None where the polynomial path's vector stands)``.
+    """
+    from .baselines import svd_from_covariance
+
+    lam, vec = np.linalg.eigh(_horn_array(n_entries))
+    gap = _gap_of(lam)
+    q = vec[..., :, 3]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., :1] < 0, -q, q)
+    svd = gap < _SVD_BELOW
+    if np.any(svd):
+        B = np.stack([np.asarray(v, dtype=np.float64) for v in b], -1).reshape(np.shape(gap) + (3, 3))
+        q = np.where(svd[..., None], svd_from_covariance(B)[1], q)
+    return gap, q
 
 
 def rotor_from_covariance(b, bound=None):
@@ -426,14 +457,29 @@ def rotor_from_covariance(b, bound=None):
     mu1_2 = mu1 * mu1
     if scalar:
         gap = (mu1 - mu2) / mu1 if mu1 > 0 else 0.0
-        if gap < _GAP_RECHECK or dp1 < _GAP_RECHECK**2 * mu1_2 * mu1 or dq2 < _GAP_RECHECK * mu1_2:
-            gap = float(_gap_from_eigenvalues(n))
+        if math.isfinite(fro) and (gap < _GAP_RECHECK or dp1 < _GAP_RECHECK**2 * mu1_2 * mu1
+                                   or dq2 < _GAP_RECHECK * mu1_2 or not ok):
+            g, qe = _eigen_fallback(b, n)
+            gap = float(g)
+            if gap < _GAP_RECHECK or not ok:
+                v, ok = tuple(qe.tolist()), True
+                mu1 = _rayleigh(n, v)
         return v, math.ldexp(mu1, e), gap, int(iterations), ok
     gap = np.where(mu1 > 0, ops.div(mu1 - mu2, mu1), 0.0)
     recheck = ((gap < _GAP_RECHECK) | (dp1 < _GAP_RECHECK**2 * mu1_2 * mu1)
-               | (dq2 < _GAP_RECHECK * mu1_2)) & ~zero
+               | (dq2 < _GAP_RECHECK * mu1_2) | ~ok) & ~zero & np.isfinite(fro)
     if recheck.any():
-        gap = np.where(recheck, _gap_from_eigenvalues(n), gap)
+        idx = np.nonzero(recheck)
+        g, qe = _eigen_fallback(tuple(np.broadcast_to(c, recheck.shape)[idx] for c in b),
+                                tuple(np.broadcast_to(c, recheck.shape)[idx] for c in n))
+        gap = np.array(gap, dtype=np.float64)
+        gap[idx] = g
+        swap = (g < _GAP_RECHECK) | ~ok[idx]
+        v = tuple(np.array(np.broadcast_to(c, recheck.shape), dtype=np.float64) for c in v)
+        for i in range(4):
+            v[i][tuple(j[swap] for j in idx)] = qe[swap, i]
+        ok = ok | recheck
+        mu1 = np.where(recheck, _rayleigh(n, v), mu1)
     identity = (1.0, 0.0, 0.0, 0.0)
     v = tuple(np.where(zero, i, c) for i, c in zip(identity, v))
     gap = np.where(zero, 0.0, gap)
