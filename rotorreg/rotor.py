@@ -332,6 +332,13 @@ def _rayleigh(n, v):
             + 2.0 * (n01 * w * x + n02 * w * y + n03 * w * z + n12 * x * y + n13 * x * z + n23 * y * z))
 
 
+def _residual(n, v):
+    """``|N v − ρ v|²`` with ρ the Rayleigh quotient: the eigenvector's error is about ``|N v − ρ v|`` over the gap."""
+    rho = _rayleigh(n, v)
+    r = _sym_matvec(n, v)
+    return sum((a - rho * c) ** 2 for a, c in zip(r, v))
+
+
 def _second_root(c2, c1, mu1, tol, ops):
     """μ2: largest root of the deflated cubic ``det(μI − N)/(μ − μ1)``, by Newton down from ``mu1``.
 
@@ -374,8 +381,9 @@ def _eigen_fallback(b, n_entries):
     """g_H and the rotor from a backward-stable symmetric eigen-solver, where polynomial roots lose accuracy.
 
     For near-multiple top eigenvalues (g_H < 1e-4) the inverse iteration of ``_top_eigenvector`` can stop
-    before it separates v1 from v2 (Newton converges only linearly at a multiple root), so the vector comes
-    from ``numpy.linalg.eigh`` instead (error ≈ ε/g_H); where g_H < 1e-10 (the data determine no rotation),
+    before it separates v1 from v2 (Newton converges only linearly at a multiple root, and stops within 2δ
+    of μ1), so the caller keeps whichever of its vector and ``numpy.linalg.eigh``'s has the smaller residual
+    ``|N v − ρ v|`` (the vector's error is that over the gap); where g_H < 1e-10 (no rotation determined),
     from SVD-Kabsch of ``B`` itself, which keeps what the sums of ``N(B)`` round away (a far point dominating
     B). Returns ``(gap, quaternion array (..., 4) or None where the polynomial path's vector stands)``.
     """
@@ -462,8 +470,10 @@ def rotor_from_covariance(b, bound=None):
             g, qe = _eigen_fallback(b, n)
             gap = float(g)
             if gap < _GAP_RECHECK or not ok:
-                v, ok = tuple(qe.tolist()), True
-                mu1 = _rayleigh(n, v)
+                ve = tuple(qe.tolist())
+                if not ok or gap < _SVD_BELOW or _residual(n, ve) < _residual(n, v):
+                    v, ok = ve, True
+                    mu1 = _rayleigh(n, v)
         return v, math.ldexp(mu1, e), gap, int(iterations), ok
     gap = np.where(mu1 > 0, ops.div(mu1 - mu2, mu1), 0.0)
     recheck = ((gap < _GAP_RECHECK) | (dp1 < _GAP_RECHECK**2 * mu1_2 * mu1)
@@ -474,7 +484,10 @@ def rotor_from_covariance(b, bound=None):
                                 tuple(np.broadcast_to(c, recheck.shape)[idx] for c in n))
         gap = np.array(gap, dtype=np.float64)
         gap[idx] = g
-        swap = (g < _GAP_RECHECK) | ~ok[idx]
+        n_sub = tuple(np.broadcast_to(c, recheck.shape)[idx] for c in n)
+        v_sub = tuple(np.broadcast_to(c, recheck.shape)[idx] for c in v)
+        better = _residual(n_sub, tuple(qe.T)) < _residual(n_sub, v_sub)
+        swap = ((g < _GAP_RECHECK) & (better | (g < _SVD_BELOW))) | ~np.broadcast_to(ok, recheck.shape)[idx]
         v = tuple(np.array(np.broadcast_to(c, recheck.shape), dtype=np.float64) for c in v)
         for i in range(4):
             v[i][tuple(j[swap] for j in idx)] = qe[swap, i]

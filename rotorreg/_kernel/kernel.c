@@ -376,6 +376,17 @@ static double rayleigh(const double *n, const double *v)
             + 2.0 * (n[1] * w * x + n[2] * w * y + n[3] * w * z + n[5] * x * y + n[6] * x * z + n[8] * y * z));
 }
 
+/* |N v - rho v|^2, rho the Rayleigh quotient (rotor.py _residual) */
+static double residual2(const double *n, const double *v)
+{
+    double rho = rayleigh(n, v);
+    double r0 = n[0] * v[0] + n[1] * v[1] + n[2] * v[2] + n[3] * v[3] - rho * v[0];
+    double r1 = n[1] * v[0] + n[4] * v[1] + n[5] * v[2] + n[6] * v[3] - rho * v[1];
+    double r2 = n[2] * v[0] + n[5] * v[1] + n[7] * v[2] + n[8] * v[3] - rho * v[2];
+    double r3 = n[3] * v[0] + n[6] * v[1] + n[8] * v[2] + n[9] * v[3] - rho * v[3];
+    return r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3;
+}
+
 /* Jacobi eigen-solver of a symmetric 4x4 matrix (10 upper entries): eigenvalues ascending, vectors as columns.
  * Backward stable: exact to rounding even where eigenvalues are multiple. */
 static void jacobi4(const double *n, double lam[4], double V[4][4])
@@ -609,17 +620,22 @@ static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
             /* near-multiple top eigenvalues: the inverse iteration above may stop short of separating v1
              * from v2; take the backward-stable eigenvector instead (or SVD-Kabsch where g_H says the data
              * determine no rotation, whose B may carry what N(B)'s sums have rounded away) */
+            double ve[4];
             if (gap < SVD_BELOW) {
                 double R[9];
                 svd_rotation(b, R);
-                matrix_to_quaternion(R, v);
+                matrix_to_quaternion(R, ve);
             } else {
                 double sg = V[0][3] < 0 ? -1.0 : 1.0;
                 double nv = sqrt(V[0][3] * V[0][3] + V[1][3] * V[1][3] + V[2][3] * V[2][3] + V[3][3] * V[3][3]);
-                for (int i = 0; i < 4; i++) v[i] = V[i][3] * sg / nv;
+                for (int i = 0; i < 4; i++) ve[i] = V[i][3] * sg / nv;
             }
-            mu1 = rayleigh(n, v);
-            ok = 1;
+            /* keep the vector with the smaller residual |N v - rho v| (its error is that over the gap) */
+            if (!ok || gap < SVD_BELOW || residual2(n, ve) < residual2(n, v)) {
+                memcpy(v, ve, sizeof ve);
+                mu1 = rayleigh(n, v);
+                ok = 1;
+            }
         }
     }
     memcpy(out->q, v, sizeof v);

@@ -1,0 +1,282 @@
+"""The compiled kernel (rotorreg._ckernel) against the numpy reference, and both against a high-precision
+oracle (mpmath) on the edge cases: near-multiple top eigenvalues, a far point under allow_degenerate, large
+offsets and far subsets in the centring.
+
+Pins (stated): on the same cross-covariance both give the same bits (no fused multiply-add in the kernel);
+their moments agree to 16ε of the data's sums; on well-conditioned problems their rotations agree to 1e-15 rad,
+on near-multiple ones both are within 10·ε/g_H of the exact optimum.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import rotorreg
+from rotorreg import kernel as K
+from rotorreg.errors import DependencyError, UsageError
+from rotorreg.registration import _moments
+from rotorreg.rotor import rotor_from_covariance
+
+mp = pytest.importorskip("mpmath")
+EPS = 2.0**-52
+EXE = Path(sys.executable).with_name("rotorreg")
+CK = pytest.importorskip("rotorreg._ckernel", reason="the compiled kernel is not built (pip install .)")
+
+
+@pytest.fixture
+def use():
+    """Switch the kernel for one test; the process default comes back afterwards."""
+    before = K.kernel_name()
+
+    def select(name):
+        return K.select(name)
+
+    yield select
+    K.select(before)
+
+
+def _rot(rng, n=None):
+    return Rotation.random(n, random_state=rng).as_matrix()
+
+
+def _angle(Ra, Rb):
+    """Rotation angle of Ra Rbᵀ, accurate for tiny angles."""
+    D = Ra @ np.swapaxes(Rb, -1, -2)
+    s = np.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], -1)
+    c = np.trace(D, axis1=-2, axis2=-1) - 1
+    return np.arctan2(np.linalg.norm(s, axis=-1), c)
+
+
+# --- the oracle: exact centred moments and Horn's top eigenvector in 50 digits ----------------------------
+
+def _oracle(P, Q):
+    """Exact optimum (quaternion, g_H) of the centred problem, in mpmath from the double data."""
+    mp.mp.dps = 50
+    n = len(P)
+    Pm = [[mp.mpf(float(x)) for x in row] for row in P]
+    Qm = [[mp.mpf(float(x)) for x in row] for row in Q]
+    cp = [mp.fsum(r[i] for r in Pm) / n for i in range(3)]
+    cq = [mp.fsum(r[i] for r in Qm) / n for i in range(3)]
+    Pm = [[r[i] - cp[i] for i in range(3)] for r in Pm]
+    Qm = [[r[i] - cq[i] for i in range(3)] for r in Qm]
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = [[mp.fsum(Pm[k][i] * Qm[k][j] for k in range(n)) for j in range(3)]
+                                                for i in range(3)]
+    N = mp.matrix([[xx + yy + zz, yz - zy, zx - xz, xy - yx], [yz - zy, xx - yy - zz, xy + yx, zx + xz],
+                   [zx - xz, xy + yx, -xx + yy - zz, yz + zy], [xy - yx, zx + xz, yz + zy, -xx - yy + zz]])
+    E, V = mp.eigsy(N)
+    order = sorted(range(4), key=lambda i: E[i])
+    q = [V[i, order[3]] for i in range(4)]
+    return q, float((E[order[3]] - E[order[2]]) / E[order[3]])
+
+
+def _mp_angle(q, exact):
+    d = min(mp.sqrt(mp.fsum((mp.mpf(float(a)) - s * b) ** 2 for a, b in zip(q, exact))) for s in (1, -1))
+    return float(4 * mp.asin(d / 2))
+
+
+def _near_multiple_cases():
+    """Determined problems whose top eigenvalues of Horn's matrix nearly coincide (g_H from 1e-10 to 1e-6)."""
+    rng = np.random.default_rng(3)
+    cases = {}
+    for d in (1e-3, 1e-4, 1e-5, 7e-6):          # nearly collinear points
+        t = rng.standard_normal(20)
+        P = np.outer(t, rng.standard_normal(3)) + d * rng.standard_normal((20, 3))
+        cases[f"collinear-{d:g}"] = (P, P @ _rot(rng).T + 1e-9 * rng.standard_normal((20, 3)))
+    for d, noise in ((1e-10, 0), (1e-8, 0), (0, 1e-9), (0, 1e-10), (1e-7, 1e-9)):   # target ≈ −source, isotropic
+        X = rng.standard_normal((30, 3))
+        X -= X.mean(0)
+        w, V = np.linalg.eigh(X.T @ X)
+        X = X @ V @ np.diag(w**-0.5) @ V.T @ np.diag([1 + d, 1, 1 - d])
+        cases[f"negated-isotropic-{d:g}-{noise:g}"] = (X, -X @ _rot(rng).T + noise * rng.standard_normal((30, 3)) + 3)
+    for d in (1e-4, 1e-8):                       # a negated cube, slightly deformed
+        S = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        S = S * (1 + d * rng.standard_normal((8, 3)))
+        cases[f"negated-cube-{d:g}"] = (S, -S @ _rot(rng).T)
+    return cases
+
+
+NEAR = _near_multiple_cases()
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+@pytest.mark.parametrize("name", list(NEAR))
+def test_near_multiple_eigenvalues_within_ten_eps_over_gap(name, kernel, use):
+    """Guards the near-multiple family: every determined problem within 10·ε/g_H of the exact optimum
+    (the inverse iteration can stop within 2δ of μ1; the eigen-solver's vector is kept where its residual
+    is smaller), no EstimationError."""
+    use(kernel)
+    P, Q = NEAR[name]
+    exact, g = _oracle(P, Q)
+    assert g >= 1e-10
+    res = rotorreg.register(P, Q)
+    assert res.degeneracy == pytest.approx(g, rel=1e-3, abs=20 * EPS)
+    assert _mp_angle(res.quaternion, exact) <= 10 * EPS / g
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+def test_far_point_allow_degenerate_keeps_the_unit_points(kernel, use):
+    """Guards allow_degenerate with 0 < g_H ≲ 1e-12: one point 1e8 away from 19 unit points. The rotor then
+    comes from SVD-Kabsch of B (whose small block survives), not nearly the second eigenvector (residuals 2.7)."""
+    use(kernel)
+    rng = np.random.default_rng(5)
+    P = rng.standard_normal((20, 3))
+    P[0] = [1e8, 0, 0]
+    Q = P @ _rot(rng).T + [1, 2, 3]
+    res = rotorreg.register(P, Q, allow_degenerate=True)
+    assert 0 < res.degeneracy < 1e-12
+    assert res.residuals[1:].max() < 1e-6
+
+
+# --- compiled against numpy ----------------------------------------------------------------------------------
+
+def test_same_covariance_same_bits():
+    """The C estimator is rotor.py operation for operation: on the same B, the same quaternion, μ1, g_H and
+    iteration count, bit for bit (well-separated problems, where no eigen-solver is consulted)."""
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(3, 40))
+        P = rng.standard_normal((n, 3)) * 10 ** rng.uniform(-3, 3)
+        Q = P @ _rot(rng).T + 1e-3 * rng.standard_normal((n, 3))
+        B = P.T @ Q
+        bound = float(np.sqrt((P * P).sum()) * np.sqrt((Q * Q).sum()))
+        q, mu1, gap, its, ok = rotor_from_covariance(tuple(B.ravel().tolist()), bound)
+        assert CK.rotor(tuple(B.ravel().tolist()), bound) == (*q, mu1, gap, its, ok)
+
+
+def _problems(rng):
+    n = 50
+    P = rng.standard_normal((n, 3)) * 3 + [1e3, -2e3, 5]
+    Q = P @ _rot(rng).T + [1, 2, 3] + 1e-4 * rng.standard_normal((n, 3))
+    w = rng.uniform(0.1, 2.0, n)
+    return P, Q, w
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+@pytest.mark.parametrize("batched", [False, True])
+def test_moments_and_estimates_pinned(weighted, batched, use):
+    """Moments agree to 16ε of the sums they are made of; rotations to 1e-15 rad, translations to 8ε|P|."""
+    rng = np.random.default_rng(1)
+    if batched:
+        pairs = [_problems(rng) for _ in range(7)]
+        P, Q, w = (np.stack(x) for x in zip(*pairs))
+    else:
+        P, Q, w = _problems(rng)
+    ws = w if weighted else None
+    out = {}
+    for k in ("compiled", "numpy"):
+        use(k)
+        m = _moments(P, Q, None if ws is None else ws / ws.max(), True)
+        out[k] = (np.stack([np.asarray(b) for b in m.b], -1), np.asarray(m.cp), rotorreg.register(P, Q, ws))
+    (bc, cpc, rc), (bn, cpn, rn) = out["compiled"], out["numpy"]
+    Pc = P - P.mean(-2, keepdims=True)
+    Qc = Q - Q.mean(-2, keepdims=True)
+    scale = np.sqrt((Pc * Pc).sum((-2, -1)) * (Qc * Qc).sum((-2, -1)))
+    assert (np.abs(bc - bn).max(-1) <= 16 * EPS * scale).all()
+    assert np.abs(cpc - cpn).max() <= 16 * EPS * np.abs(P).max()
+    assert _angle(rc.rotation, rn.rotation).max() <= 1e-15
+    assert np.abs(rc.translation - rn.translation).max() <= 8 * EPS * np.abs(P).max()
+    assert np.array_equal(rc.degeneracy > 1e-4, rn.degeneracy > 1e-4)
+
+
+def test_float32_and_strided_inputs_need_no_copy():
+    """The kernel reads float32 and any strides directly: the same moments as a contiguous float64 copy."""
+    rng = np.random.default_rng(2)
+    base = rng.standard_normal((3, 400, 6))
+    P, Q = base[:, ::2, 1:4], base[:, 1::2, ::2]              # strided views
+    W = rng.uniform(size=(3, 400))[:, ::2]
+    for a, b, w in ((P, Q, None), (P, Q, W), (P.astype(np.float32), Q.astype(np.float32), W.astype(np.float32))):
+        ref = CK.solve(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                       None if w is None else np.ascontiguousarray(w, dtype=np.float64), True, True)
+        got = CK.solve(a, b, w, True, True)
+        assert np.array_equal(got, ref)
+
+
+def test_large_offset_all_paths_agree(use):
+    """At offset 1e12, weights=None, weights=ones and the batched path give the same rotation (once 4e-8 rad
+    apart): every path refines its centre by the residual mean."""
+    rng = np.random.default_rng(4)
+    P = rng.standard_normal((200, 3)) + 1e12
+    Q = (P - 1e12) @ _rot(rng).T + 1e12 + 1e-6 * rng.standard_normal((200, 3))
+    for k in ("compiled", "numpy"):
+        use(k)
+        runs = [rotorreg.register(P, Q).rotation, rotorreg.register(P, Q, np.ones(200)).rotation,
+                rotorreg.register(P[None], Q[None]).rotation[0]]
+        for R in runs[1:]:
+            assert _angle(R, runs[0]) <= 4e-15, k
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+def test_far_subset_costs_no_digits_at_large_n(kernel, use):
+    """N > 20,000 with every 1024th point 50 units away: centred as accurately as a two-pass sum (once the
+    strided-sample centre lost two digits: 4.7e-14 against 6.8e-16)."""
+    use(kernel)
+    rng = np.random.default_rng(6)
+    n = 60_000
+    P = rng.standard_normal((n, 3))
+    P[::1024] += 50.0
+    R = _rot(rng)
+    Q = P @ R.T + [1, -2, 3]
+    res = rotorreg.register(P, Q)
+    assert _angle(res.rotation, R) <= 2e-15
+    assert np.abs(res.centroid_source - P.mean(0)).max() <= 1e-14
+
+
+# --- dispatch, fall-back, reporting ----------------------------------------------------------------------------
+
+def test_select_and_environment(use, tmp_path):
+    """ROTORREG_KERNEL=numpy forces the reference (the JSON names it); bad names are one clear error."""
+    assert use("numpy") == "numpy" and K.compiled() is None
+    assert use("compiled") == "compiled" and K.compiled() is CK
+    assert use("auto") == "compiled"
+    with pytest.raises(UsageError, match="ROTORREG_KERNEL"):
+        K.select("fortran")
+    rng = np.random.default_rng(8)
+    P = rng.standard_normal((30, 3))
+    np.save(tmp_path / "a.npy", P)
+    np.save(tmp_path / "b.npy", P @ _rot(rng).T)
+    for name in ("numpy", "compiled"):
+        env = {**os.environ, "ROTORREG_KERNEL": name}
+        out = subprocess.run([EXE, "align", tmp_path / "a.npy", tmp_path / "b.npy", "--json"], env=env,
+                             capture_output=True, text=True, check=True).stdout
+        assert json.loads(out)["diagnostics"]["kernel"] == name
+
+
+def test_numpy_path_runs_where_the_extension_is_missing():
+    """Where rotorreg._ckernel cannot be imported, "auto" runs the numpy path and "compiled" says why not."""
+    code = ("import sys; sys.modules['rotorreg._ckernel'] = None; import numpy as np, rotorreg; "
+            "from rotorreg import kernel; print(kernel.kernel_name()); "
+            "r = rotorreg.register(np.eye(3) * [1, 2, 3], np.eye(3) * [1, 2, 3]); print(r.kernel); "
+            "kernel.select('compiled')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={k: v for k, v in os.environ.items() if k != "ROTORREG_KERNEL"})
+    assert proc.stdout.split() == ["numpy", "numpy"]
+    assert "DependencyError" in proc.stderr and "not built" in proc.stderr
+    assert issubclass(DependencyError, rotorreg.RotorregError)
+
+
+def test_fast_path_matches_the_general_path(use):
+    """register()'s one-call fast path (float64, no weights) gives what the general compiled path gives."""
+    use("compiled")
+    rng = np.random.default_rng(9)
+    P = rng.standard_normal((12, 3))
+    Q = 2.0 * P @ _rot(rng).T + [4, 5, 6]
+    for scale in (False, True):
+        fast = rotorreg.register(P, Q, scale=scale)
+        slow = rotorreg.register(P, Q, np.ones(12), scale=scale)   # weights take the general path
+        assert fast.kernel == slow.kernel == "compiled"
+        assert _angle(fast.rotation, slow.rotation) <= 1e-15
+        assert fast.scale == pytest.approx(slow.scale, rel=1e-15)
+        assert np.allclose(fast.translation, slow.translation, rtol=0, atol=1e-13)
+        assert fast.to_dict()["metrics"] == pytest.approx(slow.to_dict()["metrics"], rel=1e-9, abs=1e-14)
+    with pytest.raises(rotorreg.DegenerateError):
+        rotorreg.register(np.zeros((5, 3)) + [0, 0, 1] * np.arange(5)[:, None], np.ones((5, 3)))
+    with pytest.raises(rotorreg.InputError, match="NaN"):
+        rotorreg.register(np.full((4, 3), np.nan), np.ones((4, 3)))
