@@ -48,6 +48,8 @@ typedef struct {
     npy_intp n;
 } problem_t;
 
+/* A block of k points copied into three columns (x0, x1, x2), converted from float32 and gathered from any
+ * strides: in that layout the sums below vectorise. */
 static inline void load_block(const char *base, npy_intp s0, npy_intp s1, int f32, npy_intp start, npy_intp k,
                               double *x0, double *x1, double *x2)
 {
@@ -74,69 +76,51 @@ static inline void load_block(const char *base, npy_intp s0, npy_intp s1, int f3
     }
 }
 
-static inline void load_weights(const problem_t *pr, npy_intp start, npy_intp k, double *w)
+static inline const double *block_weights(const problem_t *pr, npy_intp start, npy_intp k, double *buf)
 {
     const char *a = pr->w + start * pr->sw;
+    if (!pr->w32 && pr->sw == (npy_intp)sizeof(double)) return (const double *)a;
     if (pr->w32) {
-        for (npy_intp i = 0; i < k; i++, a += pr->sw) w[i] = *(const float *)a;
+        for (npy_intp i = 0; i < k; i++, a += pr->sw) buf[i] = *(const float *)a;
     } else {
-        for (npy_intp i = 0; i < k; i++, a += pr->sw) w[i] = *(const double *)a;
+        for (npy_intp i = 0; i < k; i++, a += pr->sw) buf[i] = *(const double *)a;
     }
+    return buf;
 }
 
-/* Moments of one block (contiguous columns), about its own mean, with a residual correction.
- * Returns the block's weight; writes its mean as provisional mean (mp[0:3], mq[0:3]) plus residual mean
- * (mp[3:6], mq[3:6]) and its centred moments (b, spp, sqq). */
-static double block_moments(npy_intp k, const double *x0, const double *x1, const double *x2, const double *y0,
-                            const double *y1, const double *y2, const double *w, int centre, double mp[6],
-                            double mq[6], double b[9], double *spp, double *sqq)
+/* Sums of one block of k points (columns x, y; weights w or NULL) shifted by a provisional centre (c, d):
+ * out = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²]. */
+static void block_sums(npy_intp k, const double *const *x, const double *const *y, const double *w,
+                       const double *c, const double *d, double *out)
 {
-    double W = 0, s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0;
-    if (w) {
-#pragma omp simd reduction(+ : W, s0, s1, s2, t0, t1, t2)
-        for (npy_intp i = 0; i < k; i++) {
-            W += w[i];
-            s0 += w[i] * x0[i]; s1 += w[i] * x1[i]; s2 += w[i] * x2[i];
-            t0 += w[i] * y0[i]; t1 += w[i] * y1[i]; t2 += w[i] * y2[i];
-        }
-    } else {
-        W = (double)k;
-        if (centre) {
-#pragma omp simd reduction(+ : s0, s1, s2, t0, t1, t2)
-            for (npy_intp i = 0; i < k; i++) {
-                s0 += x0[i]; s1 += x1[i]; s2 += x2[i];
-                t0 += y0[i]; t1 += y1[i]; t2 += y2[i];
-            }
-        }
-    }
-    double a0 = 0, a1 = 0, a2 = 0, c0 = 0, c1 = 0, c2 = 0;
-    if (centre && W > 0) {
-        a0 = s0 / W; a1 = s1 / W; a2 = s2 / W;
-        c0 = t0 / W; c1 = t1 / W; c2 = t2 / W;
-    }
-    double r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
+    const double *x0 = x[0], *x1 = x[1], *x2 = x[2], *y0 = y[0], *y1 = y[1], *y2 = y[2];
+    const double c0 = c[0], c1 = c[1], c2 = c[2], d0 = d[0], d1 = d[1], d2 = d[2];
+    double W = 0, r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
     double b00 = 0, b01 = 0, b02 = 0, b10 = 0, b11 = 0, b12 = 0, b20 = 0, b21 = 0, b22 = 0, pp = 0, qq = 0;
     if (w) {
-#pragma omp simd reduction(+ : r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
+#pragma omp simd reduction(+ : W, r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
         for (npy_intp i = 0; i < k; i++) {
-            double wi = w[i];
-            double p0 = x0[i] - a0, p1 = x1[i] - a1, p2 = x2[i] - a2;
-            double q0 = y0[i] - c0, q1 = y1[i] - c1, q2 = y2[i] - c2;
-            double v0 = wi * p0, v1 = wi * p1, v2 = wi * p2;
-            double z0 = wi * q0, z1 = wi * q1, z2 = wi * q2;
-            r0 += v0; r1 += v1; r2 += v2; u0 += z0; u1 += z1; u2 += z2;
+            const double wi = w[i];
+            const double p0 = x0[i] - c0, p1 = x1[i] - c1, p2 = x2[i] - c2;
+            const double q0 = y0[i] - d0, q1 = y1[i] - d1, q2 = y2[i] - d2;
+            const double v0 = wi * p0, v1 = wi * p1, v2 = wi * p2;
+            W += wi;
+            r0 += v0; r1 += v1; r2 += v2;
+            u0 += wi * q0; u1 += wi * q1; u2 += wi * q2;
             b00 += v0 * q0; b01 += v0 * q1; b02 += v0 * q2;
             b10 += v1 * q0; b11 += v1 * q1; b12 += v1 * q2;
             b20 += v2 * q0; b21 += v2 * q1; b22 += v2 * q2;
             pp += v0 * p0 + v1 * p1 + v2 * p2;
-            qq += z0 * q0 + z1 * q1 + z2 * q2;
+            qq += wi * (q0 * q0 + q1 * q1 + q2 * q2);
         }
     } else {
+        W = (double)k;
 #pragma omp simd reduction(+ : r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
         for (npy_intp i = 0; i < k; i++) {
-            double p0 = x0[i] - a0, p1 = x1[i] - a1, p2 = x2[i] - a2;
-            double q0 = y0[i] - c0, q1 = y1[i] - c1, q2 = y2[i] - c2;
-            r0 += p0; r1 += p1; r2 += p2; u0 += q0; u1 += q1; u2 += q2;
+            const double p0 = x0[i] - c0, p1 = x1[i] - c1, p2 = x2[i] - c2;
+            const double q0 = y0[i] - d0, q1 = y1[i] - d1, q2 = y2[i] - d2;
+            r0 += p0; r1 += p1; r2 += p2;
+            u0 += q0; u1 += q1; u2 += q2;
             b00 += p0 * q0; b01 += p0 * q1; b02 += p0 * q2;
             b10 += p1 * q0; b11 += p1 * q1; b12 += p1 * q2;
             b20 += p2 * q0; b21 += p2 * q1; b22 += p2 * q2;
@@ -144,27 +128,13 @@ static double block_moments(npy_intp k, const double *x0, const double *x1, cons
             qq += q0 * q0 + q1 * q1 + q2 * q2;
         }
     }
-    if (centre && W > 0) {
-        /* exact centroid = provisional mean + residual mean (corrected two-pass) */
-        r0 /= W; r1 /= W; r2 /= W; u0 /= W; u1 /= W; u2 /= W;
-        b00 -= W * r0 * u0; b01 -= W * r0 * u1; b02 -= W * r0 * u2;
-        b10 -= W * r1 * u0; b11 -= W * r1 * u1; b12 -= W * r1 * u2;
-        b20 -= W * r2 * u0; b21 -= W * r2 * u1; b22 -= W * r2 * u2;
-        pp -= W * (r0 * r0 + r1 * r1 + r2 * r2);
-        qq -= W * (u0 * u0 + u1 * u1 + u2 * u2);
-    } else {
-        r0 = r1 = r2 = u0 = u1 = u2 = 0.0;
-    }
-    /* the mean as provisional + residual, kept apart: their sum would round at the data's offset */
-    mp[0] = a0; mp[1] = a1; mp[2] = a2; mq[0] = c0; mq[1] = c1; mq[2] = c2;
-    mp[3] = r0; mp[4] = r1; mp[5] = r2; mq[3] = u0; mq[4] = u1; mq[5] = u2;
-    b[0] = b00; b[1] = b01; b[2] = b02; b[3] = b10; b[4] = b11; b[5] = b12; b[6] = b20; b[7] = b21; b[8] = b22;
-    *spp = pp;
-    *sqq = qq;
-    return W;
+    out[0] = W;
+    out[1] = r0; out[2] = r1; out[3] = r2; out[4] = u0; out[5] = u1; out[6] = u2;
+    out[7] = b00; out[8] = b01; out[9] = b02; out[10] = b10; out[11] = b11; out[12] = b12;
+    out[13] = b20; out[14] = b21; out[15] = b22; out[16] = pp; out[17] = qq;
 }
 
-/* Neumaier's compensated sum: the block sums are added without a growing error. */
+/* Neumaier's compensated sum: the blocks' moments add up without a growing error. */
 static inline void kadd(double *s, double *c, double x)
 {
     double t = *s + x;
@@ -173,43 +143,80 @@ static inline void kadd(double *s, double *c, double x)
     *s = t;
 }
 
+/* Moments of one problem in one pass over blocks of BLK points (the corrected two-pass algorithm per block,
+ * without a second read of the data):
+ *  - the first block is centred at its own mean (the only block read twice, from cache): that is the
+ *    reference `ref`; every later block is shifted by the running mean so far (ref + e, a double: x − c is
+ *    exact at large offsets), and its residual mean r = Σw(x − c)/W corrects the shift exactly;
+ *  - blocks merge by Welford/Chan updates of their means as offsets from ref, so no subset far from the
+ *    first points and no offset costs digits; the within-block moments add up with compensation. */
 static void problem_moments(const problem_t *pr, int centre, moments_t *m)
 {
-    double buf[7 * BLK];
-    double *x0 = buf, *x1 = buf + BLK, *x2 = buf + 2 * BLK, *y0 = buf + 3 * BLK, *y1 = buf + 4 * BLK,
-           *y2 = buf + 5 * BLK, *w = pr->w ? buf + 6 * BLK : NULL;
-    double sum[11] = {0}, comp[11] = {0};
+    double buf[6 * BLK], bw[BLK];
+    double *x[3] = {buf, buf + BLK, buf + 2 * BLK}, *y[3] = {buf + 3 * BLK, buf + 4 * BLK, buf + 5 * BLK};
+    double sum[11] = {0}, comp[11] = {0}, between[11] = {0};
     double W = 0.0, ref_p[3] = {0, 0, 0}, ref_q[3] = {0, 0, 0}, ep[3] = {0, 0, 0}, eq[3] = {0, 0, 0};
-    double between[11] = {0};
     int first = 1;
     for (npy_intp s = 0; s < pr->n; s += BLK) {
         npy_intp k = pr->n - s < BLK ? pr->n - s : BLK;
-        load_block(pr->p, pr->sp0, pr->sp1, pr->p32, s, k, x0, x1, x2);
-        load_block(pr->q, pr->sq0, pr->sq1, pr->q32, s, k, y0, y1, y2);
-        if (w) load_weights(pr, s, k, w);
-        double mp[6], mq[6], b[9], spp, sqq;
-        double Wb = block_moments(k, x0, x1, x2, y0, y1, y2, w, centre, mp, mq, b, &spp, &sqq);
-        for (int i = 0; i < 9; i++) kadd(&sum[i], &comp[i], b[i]);
-        kadd(&sum[9], &comp[9], spp);
-        kadd(&sum[10], &comp[10], sqq);
+        load_block(pr->p, pr->sp0, pr->sp1, pr->p32, s, k, x[0], x[1], x[2]);
+        load_block(pr->q, pr->sq0, pr->sq1, pr->q32, s, k, y[0], y[1], y[2]);
+        const double *w = pr->w ? block_weights(pr, s, k, bw) : NULL;
+        double c[3] = {0, 0, 0}, d[3] = {0, 0, 0}, o[18];
+        if (centre && !first) {
+            for (int i = 0; i < 3; i++) {
+                c[i] = ref_p[i] + ep[i];
+                d[i] = ref_q[i] + eq[i];
+            }
+        } else if (centre) {           /* the first block: its plain mean as the provisional centre */
+            double t = 0;
+            for (npy_intp i = 0; i < k; i++) {
+                double wi = w ? w[i] : 1.0;
+                t += wi;
+                for (int j = 0; j < 3; j++) {
+                    c[j] += wi * x[j][i];
+                    d[j] += wi * y[j][i];
+                }
+            }
+            if (t > 0)
+                for (int j = 0; j < 3; j++) {
+                    c[j] /= t;
+                    d[j] /= t;
+                }
+            else
+                for (int j = 0; j < 3; j++) c[j] = d[j] = 0.0;
+        }
+        block_sums(k, (const double *const *)x, (const double *const *)y, w, c, d, o);
+        double Wb = o[0];
         if (!centre || !(Wb > 0)) {
+            for (int i = 0; i < 11; i++) kadd(&sum[i], &comp[i], o[7 + i]);
             W += Wb;
             continue;
         }
-        if (first) {        /* the first block's mean is the reference: the others are offsets from it */
-            memcpy(ref_p, mp, sizeof ref_p);
-            memcpy(ref_q, mq, sizeof ref_q);
-            memcpy(ep, mp + 3, sizeof ep);
-            memcpy(eq, mq + 3, sizeof eq);
+        double r[3], u[3];
+        for (int i = 0; i < 3; i++) {
+            r[i] = o[1 + i] / Wb;
+            u[i] = o[4 + i] / Wb;
+        }
+        /* the block's moments about its exact mean c + r */
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) kadd(&sum[3 * i + j], &comp[3 * i + j], o[7 + 3 * i + j] - Wb * r[i] * u[j]);
+        kadd(&sum[9], &comp[9], o[16] - Wb * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]));
+        kadd(&sum[10], &comp[10], o[17] - Wb * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]));
+        if (first) {
+            memcpy(ref_p, c, sizeof ref_p);
+            memcpy(ref_q, d, sizeof ref_q);
+            memcpy(ep, r, sizeof ep);
+            memcpy(eq, u, sizeof eq);
             W = Wb;
             first = 0;
             continue;
         }
-        /* Welford/Chan: merge the block's mean (an offset from the reference) into the running mean */
+        /* Welford/Chan: merge the block's mean, as an offset from ref, into the running mean */
         double Wn = W + Wb, f = Wb / Wn, g = W * Wb / Wn, dp[3], dq[3];
         for (int i = 0; i < 3; i++) {
-            dp[i] = ((mp[i] - ref_p[i]) + mp[i + 3]) - ep[i];
-            dq[i] = ((mq[i] - ref_q[i]) + mq[i + 3]) - eq[i];
+            dp[i] = ((c[i] - ref_p[i]) + r[i]) - ep[i];
+            dq[i] = ((d[i] - ref_q[i]) + u[i]) - eq[i];
         }
         for (int i = 0; i < 3; i++)
             for (int j = 0; j < 3; j++) between[3 * i + j] += g * dp[i] * dq[j];
