@@ -15,7 +15,8 @@ cc = meson.get_compiler('c')
 numpy_include = run_command(py, ['-c', 'import numpy; print(numpy.get_include())'], check: true).stdout().strip()
 
 # -ffp-contract=off: no fused multiply-add, so the estimator gives the numpy reference's bits on the same B;
-# -fopenmp-simd: the `omp simd` reductions of the moments loop vectorise (no OpenMP runtime is linked).
+# -fopenmp-simd: the `omp simd` reductions of the moments loop vectorise (no OpenMP runtime is linked);
+# threads (pthreads) share large problems and batches between the cores, without the GIL.
 kernel_args = cc.get_supported_arguments(['-ffp-contract=off', '-fopenmp-simd', '-fno-math-errno',
                                           '-Wno-missing-field-initializers', '-Wno-unused-parameter'])
 
@@ -23,7 +24,7 @@ py.extension_module(
   '_ckernel',
   'rotorreg/_kernel/kernel.c',
   c_args: kernel_args + ['-I' + numpy_include],
-  dependencies: py.dependency(),
+  dependencies: [py.dependency(), dependency('threads')],
   install: true,
   subdir: 'rotorreg',
 )

@@ -107,10 +107,11 @@ class _Moments:
     ``Σ w|q̃|²``, the centroids (``p̃ = p − p̄`` when centred) and the total weight. Values are in the
     units of the data divided by ``2**exp_p`` (source) and ``2**exp_q`` (target)."""
 
-    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q", "est")
+    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q", "est", "rescale")
 
     def __init__(self):
         self.est = None     # the compiled kernel's rotor estimate, computed with the moments
+        self.rescale = None     # the compiled kernel's verdict of _needs_rescale
 
 
 def _small_gram(P, Q, w, centre):
@@ -243,34 +244,35 @@ def _moments_batch(P, Q, w, centre):
 
 def _moments_compiled(kernel, P, Q, w, centre, estimate):
     """Moments (and with ``estimate`` the rotor estimate) of every problem from the compiled kernel's one
-    blocked pass (rotorreg/_kernel/kernel.c): each block of 256 points centred at its own mean with a residual
-    correction, blocks merged by Welford updates, so every path centres as accurately as a two-pass sum."""
-    rows = kernel.solve(P, Q, w, centre, estimate)
+    blocked pass (rotorreg/_kernel/kernel.c): the first block of 256 points centred at its mean, the others at
+    the running mean, each corrected by its residual mean and merged by Welford updates, so every path
+    centres as accurately as a two-pass sum."""
+    rows, m_rescale, ok = kernel.solve(P, Q, w, centre, estimate)
     m = _Moments()
     m.exp_p = m.exp_q = 0
+    m.rescale = m_rescale
     if P.ndim == 2:
         r = rows.tolist()
         m.b, m.spp, m.sqq, m.total = tuple(r[:9]), r[9], r[10], r[17]
         m.cp, m.cq = rows[11:14], rows[14:17]
         if estimate:
             m.est = CovarianceEstimate(tuple(r[18:22]), r[22], r[23], int(r[24]), rows[26:35].reshape(3, 3))
-            ok = r[25]
     else:
         m.b = tuple(np.moveaxis(rows[..., :9], -1, 0))
         m.spp, m.sqq, m.total = rows[..., 9], rows[..., 10], rows[..., 17]
         m.cp, m.cq = rows[..., 11:14], rows[..., 14:17]
-        if estimate:
-            q = np.moveaxis(rows[..., 18:22], -1, 0)
-            m.est = CovarianceEstimate(tuple(q), rows[..., 22], rows[..., 23], rows[..., 24].astype(np.int64),
+        if estimate:    # the quaternions as one (..., 4) array: no per-component stacking
+            m.est = CovarianceEstimate(rows[..., 18:22], rows[..., 22], rows[..., 23], rows[..., 24].astype(np.int64),
                                        rows[..., 26:35].reshape(rows.shape[:-1] + (3, 3)))
-            ok = rows[..., 25].all()
-    if estimate and not ok and np.isfinite(rows[..., :11]).all():
+    if estimate and not ok and not m_rescale:
         raise EstimationError("the rotor estimator found no positive-definite shift (non-finite data?)")
     return m
 
 
 def _needs_rescale(m) -> bool:
     """True where the sums of squares or ``B`` over- or underflowed (or NaN/Inf came in)."""
+    if m.rescale is not None:       # the compiled kernel checked already
+        return m.rescale
     if isinstance(m.spp, float):
         total = m.spp + m.sqq + sum(m.b)
         if not math.isfinite(total):
@@ -384,6 +386,8 @@ def _rotation_matrix(q, single, R=None):
 
 
 def _quaternion_array(q, single):
+    if isinstance(q, np.ndarray):       # the compiled kernel's (..., 4) array already
+        return q
     return np.array(q) if single else np.stack(q, axis=-1)
 
 

@@ -194,8 +194,8 @@ def test_float32_and_strided_inputs_need_no_copy():
     W = rng.uniform(size=(3, 400))[:, ::2]
     for a, b, w in ((P, Q, None), (P, Q, W), (P.astype(np.float32), Q.astype(np.float32), W.astype(np.float32))):
         ref = CK.solve(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
-                       None if w is None else np.ascontiguousarray(w, dtype=np.float64), True, True)
-        got = CK.solve(a, b, w, True, True)
+                       None if w is None else np.ascontiguousarray(w, dtype=np.float64), True, True)[0]
+        got = CK.solve(a, b, w, True, True)[0]
         assert np.array_equal(got, ref)
 
 

@@ -13,6 +13,7 @@
  *   - the loop over a batch, without the GIL.
  * Equations: docs/method.md, paper eqs. 3.5, 5.3, 7.1, Algorithm 1.
  */
+#define _POSIX_C_SOURCE 200809L
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
@@ -20,7 +21,9 @@
 
 #include <float.h>
 #include <math.h>
+#include <pthread.h>
 #include <string.h>
+#include <unistd.h>
 
 #define NEWTON_CAP 60
 #define EPS (DBL_EPSILON)
@@ -150,15 +153,21 @@ static inline void kadd(double *s, double *c, double x)
  *    exact at large offsets), and its residual mean r = Σw(x − c)/W corrects the shift exactly;
  *  - blocks merge by Welford/Chan updates of their means as offsets from ref, so no subset far from the
  *    first points and no offset costs digits; the within-block moments add up with compensation. */
-static void problem_moments(const problem_t *pr, int centre, moments_t *m)
+/* The moments of points [start, end) of a problem: centred moments (sum + compensation + between-block
+ * part) about the mean ref + e. */
+typedef struct {
+    double W, ref_p[3], ref_q[3], ep[3], eq[3], M[11];
+} partial_t;
+
+static void range_moments(const problem_t *pr, int centre, npy_intp start, npy_intp end, partial_t *out)
 {
     double buf[6 * BLK], bw[BLK];
     double *x[3] = {buf, buf + BLK, buf + 2 * BLK}, *y[3] = {buf + 3 * BLK, buf + 4 * BLK, buf + 5 * BLK};
     double sum[11] = {0}, comp[11] = {0}, between[11] = {0};
     double W = 0.0, ref_p[3] = {0, 0, 0}, ref_q[3] = {0, 0, 0}, ep[3] = {0, 0, 0}, eq[3] = {0, 0, 0};
     int first = 1;
-    for (npy_intp s = 0; s < pr->n; s += BLK) {
-        npy_intp k = pr->n - s < BLK ? pr->n - s : BLK;
+    for (npy_intp s = start; s < end; s += BLK) {
+        npy_intp k = end - s < BLK ? end - s : BLK;
         load_block(pr->p, pr->sp0, pr->sp1, pr->p32, s, k, x[0], x[1], x[2]);
         load_block(pr->q, pr->sq0, pr->sq1, pr->q32, s, k, y[0], y[1], y[2]);
         const double *w = pr->w ? block_weights(pr, s, k, bw) : NULL;
@@ -228,14 +237,110 @@ static void problem_moments(const problem_t *pr, int centre, moments_t *m)
         }
         W = Wn;
     }
-    for (int i = 0; i < 9; i++) m->b[i] = (sum[i] + comp[i]) + between[i];
-    m->spp = (sum[9] + comp[9]) + between[9];
-    m->sqq = (sum[10] + comp[10]) + between[10];
-    for (int i = 0; i < 3; i++) {
-        m->cp[i] = ref_p[i] + ep[i];
-        m->cq[i] = ref_q[i] + eq[i];
+    for (int i = 0; i < 11; i++) out->M[i] = (sum[i] + comp[i]) + between[i];
+    memcpy(out->ref_p, ref_p, sizeof ref_p);
+    memcpy(out->ref_q, ref_q, sizeof ref_q);
+    memcpy(out->ep, ep, sizeof ep);
+    memcpy(out->eq, eq, sizeof eq);
+    out->W = W;
+}
+
+/* Chan's merge of the moments of two ranges (a <- a + b), the mean difference taken between references. */
+static void merge_partial(partial_t *a, const partial_t *b, int centre)
+{
+    if (!centre || !(b->W > 0) || !(a->W > 0)) {
+        for (int i = 0; i < 11; i++) a->M[i] += b->M[i];
+        if (centre && !(a->W > 0)) {
+            memcpy(a->ref_p, b->ref_p, sizeof a->ref_p);
+            memcpy(a->ref_q, b->ref_q, sizeof a->ref_q);
+            memcpy(a->ep, b->ep, sizeof a->ep);
+            memcpy(a->eq, b->eq, sizeof a->eq);
+        }
+        a->W += b->W;
+        return;
     }
-    m->total = W;
+    double Wn = a->W + b->W, f = b->W / Wn, g = a->W * b->W / Wn, dp[3], dq[3];
+    for (int i = 0; i < 3; i++) {
+        dp[i] = (b->ref_p[i] - a->ref_p[i]) + (b->ep[i] - a->ep[i]);
+        dq[i] = (b->ref_q[i] - a->ref_q[i]) + (b->eq[i] - a->eq[i]);
+    }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) a->M[3 * i + j] += b->M[3 * i + j] + g * dp[i] * dq[j];
+    a->M[9] += b->M[9] + g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
+    a->M[10] += b->M[10] + g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
+    for (int i = 0; i < 3; i++) {
+        a->ep[i] += f * dp[i];
+        a->eq[i] += f * dq[i];
+    }
+    a->W = Wn;
+}
+
+static void finish_moments(const partial_t *a, moments_t *m)
+{
+    memcpy(m->b, a->M, 9 * sizeof(double));
+    m->spp = a->M[9];
+    m->sqq = a->M[10];
+    for (int i = 0; i < 3; i++) {
+        m->cp[i] = a->ref_p[i] + a->ep[i];
+        m->cq[i] = a->ref_q[i] + a->eq[i];
+    }
+    m->total = a->W;
+}
+
+/* Threads for large work: the machine's cores, at most MAX_THREADS, one per PER_THREAD points at least. */
+#define MAX_THREADS 8
+#define PER_THREAD 65536
+
+static long cores = 1;      /* set at import */
+
+static int thread_count(npy_intp work)
+{
+    if (work < 2 * PER_THREAD) return 1;
+    npy_intp t = work / PER_THREAD;
+    if (t > cores) t = cores;
+    if (t > MAX_THREADS) t = MAX_THREADS;
+    return t < 1 ? 1 : (int)t;
+}
+
+typedef struct {
+    const problem_t *pr;
+    int centre;
+    npy_intp start, end;
+    partial_t part;
+} range_job_t;
+
+static void *range_job(void *arg)
+{
+    range_job_t *j = (range_job_t *)arg;
+    range_moments(j->pr, j->centre, j->start, j->end, &j->part);
+    return NULL;
+}
+
+static void problem_moments(const problem_t *pr, int centre, moments_t *m)
+{
+    int nt = thread_count(pr->n);
+    range_job_t jobs[MAX_THREADS];
+    if (nt > 1) {              /* split at block boundaries, merge in order */
+        npy_intp blocks = (pr->n + BLK - 1) / BLK;
+        pthread_t tid[MAX_THREADS];
+        int started[MAX_THREADS] = {0};
+        for (int t = 0; t < nt; t++) {
+            jobs[t].pr = pr;
+            jobs[t].centre = centre;
+            jobs[t].start = (blocks * t / nt) * BLK;
+            jobs[t].end = t == nt - 1 ? pr->n : (blocks * (t + 1) / nt) * BLK;
+            if (t > 0) started[t] = pthread_create(&tid[t], NULL, range_job, &jobs[t]) == 0;
+        }
+        range_job(&jobs[0]);
+        for (int t = 1; t < nt; t++) {
+            if (started[t]) pthread_join(tid[t], NULL);
+            else range_job(&jobs[t]);
+            merge_partial(&jobs[0].part, &jobs[t].part, centre);
+        }
+    } else {
+        range_moments(pr, centre, 0, pr->n, &jobs[0].part);
+    }
+    finish_moments(&jobs[0].part, m);
 }
 
 /* ---------------------------------------------------------------------------------------------------------- */
@@ -732,12 +837,57 @@ static void solve_one(const problem_t *pr, int centre, int estimate, double *row
     rotation_entries(e.q, row + O_R);
 }
 
+/* True where the sums of squares or B over- or underflowed, or NaN/Inf came in (registration._needs_rescale) */
+static int needs_rescale(const double *row)
+{
+    static const double HUGE_ = 8.452712498170644e+270, TINY_ = 1.1830521861667747e-271;   /* 2^900, 2^-900 */
+    double chk = row[O_SPP] + row[O_SQQ];
+    for (int i = 0; i < 9; i++) chk += row[O_B + i];
+    return !isfinite(chk) || row[O_SPP] < TINY_ || row[O_SPP] > HUGE_ || row[O_SQQ] < TINY_ || row[O_SQQ] > HUGE_;
+}
+
+typedef struct {
+    PyArrayObject *P, *Q, *W;
+    int nb;
+    npy_intp begin, end;
+    int centre, estimate;
+    double *rows;
+    int rescale, ok;
+} batch_job_t;
+
+static void *batch_job(void *arg)
+{
+    batch_job_t *j = (batch_job_t *)arg;
+    for (npy_intp i = j->begin; i < j->end; i++) {
+        problem_t pr;
+        double *row = j->rows + i * O_WIDTH;
+        problem_at(j->P, j->Q, j->W, j->nb, i, &pr);
+        solve_one(&pr, j->centre, j->estimate, row);
+        j->rescale |= needs_rescale(row);
+        if (j->estimate) j->ok &= row[O_OK] != 0;
+    }
+    return NULL;
+}
+
+static void run_jobs(batch_job_t *jobs, int nt)
+{
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int t = 1; t < nt; t++) started[t] = pthread_create(&tid[t], NULL, batch_job, &jobs[t]) == 0;
+    batch_job(&jobs[0]);
+    for (int t = 1; t < nt; t++) {
+        if (started[t]) pthread_join(tid[t], NULL);
+        else batch_job(&jobs[t]);
+    }
+}
+
 static const char solve_doc[] =
-    "solve(P, Q, W, centre, estimate) -> (..., 35) float64 array\n\n"
+    "solve(P, Q, W, centre, estimate) -> (rows, rescale, ok)\n\n"
     "Moments (and, if `estimate`, the rotor estimate) of every problem of (..., N, 3) arrays P, Q (float32 or\n"
     "float64, any strides) with optional (N,) or (..., N) weights W (or None). Shapes must already be valid.\n"
     "Each row: B (9), Spp, Sqq, centroid of P (3), of Q (3), total weight, quaternion (4), mu1, g_H,\n"
-    "iterations, ok, R (9 row-major).";
+    "iterations, ok, R (9 row-major). `rescale`: some sums over- or underflowed (or NaN/Inf came in);\n"
+    "`ok`: every estimate found a positive-definite shift.";
 
 static PyObject *py_solve(PyObject *self, PyObject *args)
 {
@@ -775,25 +925,29 @@ static PyObject *py_solve(PyObject *self, PyObject *args)
     double *rows = (double *)PyArray_DATA(out);
     int nb = nd - 2;
     npy_intp n = PyArray_DIM(P, nd - 2);
+    batch_job_t jobs[MAX_THREADS];
+    int nt = count > 1 ? thread_count(count * n) : 1;
+    if (nt > count) nt = (int)count;
+    for (int t = 0; t < nt; t++) {
+        batch_job_t j = {P, Q, W, nb, count * t / nt, count * (t + 1) / nt, centre, estimate, rows, 0, 1};
+        jobs[t] = j;
+    }
     if (count * n > 4096) {
         Py_BEGIN_ALLOW_THREADS
-        for (npy_intp i = 0; i < count; i++) {
-            problem_t pr;
-            problem_at(P, Q, W, nb, i, &pr);
-            solve_one(&pr, centre, estimate, rows + i * O_WIDTH);
-        }
+        run_jobs(jobs, nt);
         Py_END_ALLOW_THREADS
     } else {
-        for (npy_intp i = 0; i < count; i++) {
-            problem_t pr;
-            problem_at(P, Q, W, nb, i, &pr);
-            solve_one(&pr, centre, estimate, rows + i * O_WIDTH);
-        }
+        run_jobs(jobs, nt);
+    }
+    int rescale = 0, ok = 1;
+    for (int t = 0; t < nt; t++) {
+        rescale |= jobs[t].rescale;
+        ok &= jobs[t].ok;
     }
     Py_DECREF(P);
     Py_DECREF(Q);
     Py_XDECREF(W);
-    return (PyObject *)out;
+    return Py_BuildValue("NOO", out, rescale ? Py_True : Py_False, ok ? Py_True : Py_False);
 fail:
     Py_XDECREF(P);
     Py_XDECREF(Q);
@@ -844,12 +998,8 @@ static PyObject *py_register_single(PyObject *self, PyObject *args)
     } else {
         solve_one(&pr, 1, 1, row);
     }
-    double chk = row[O_SPP] + row[O_SQQ];
-    for (int i = 0; i < 9; i++) chk += row[O_B + i];
-    for (int i = 0; i < 6; i++) chk += row[O_CP + i];
-    static const double HUGE_ = 8.452712498170644e+270, TINY_ = 1.1830521861667747e-271;   /* 2^900, 2^-900 */
-    if (!isfinite(chk) || row[O_SPP] < TINY_ || row[O_SPP] > HUGE_ || row[O_SQQ] < TINY_ || row[O_SQQ] > HUGE_
-        || !row[O_OK])
+    if (needs_rescale(row) || !isfinite(row[O_CP] + row[O_CP + 1] + row[O_CP + 2] + row[O_CQ] + row[O_CQ + 1]
+                                        + row[O_CQ + 2]) || !row[O_OK])
         Py_RETURN_NONE;
     double s = 1.0;
     if (scale) s = row[O_SPP] > 0 ? row[O_MU1] / row[O_SPP] : 1.0;
@@ -887,6 +1037,8 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernel",
 PyMODINIT_FUNC PyInit__ckernel(void)
 {
     import_array();
+    cores = sysconf(_SC_NPROCESSORS_ONLN);
+    if (cores < 1) cores = 1;
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
     PyModule_AddIntConstant(m, "WIDTH", O_WIDTH);
