@@ -72,22 +72,51 @@ def _kabsch(P, Q):
     return R, cq - R @ cp
 
 
+#: The authors' C++ LARotorEstimator, µs per call on this machine (docs/method.md): the estimate alone.
+AUTHORS_CPP_US = {10: 0.13, 1000: 2.5, 100_000: 295.0, 1_000_000: 5345.0}
+
+
+def _kernels():
+    """The estimator kernels to time: the compiled one where it is built, and the numpy reference."""
+    from rotorreg import kernel
+
+    names = ["compiled", "numpy"] if kernel.select("auto") == "compiled" else ["numpy"]
+    if names == ["numpy"]:
+        print("note: the compiled kernel is not built; only the numpy path is timed", file=sys.stderr)
+    return names
+
+
+def _with_kernel(name, fn):
+    from rotorreg import kernel
+
+    kernel.select(name)
+    try:
+        return fn()
+    finally:
+        kernel.select("auto")
+
+
 def bench_register(echo, quick=False):
-    """Targets (issue 2): N=10, 1000 ≤ 1.0× Open3D; 1e5, 1e6 ≤ 0.5× Open3D; all ≤ 0.25× SciPy;
-    1e6 ≤ 2× one ``source.T @ target``."""
+    """Targets (issue 10): N = 10 and 1,000: ≤ 0.3× Open3D's point-to-point estimation (with its
+    conversions); N = 1e5 and 1e6: ≤ 2× the one-pass floor ``numpy.dot(P.ravel(), Q.ravel())`` and
+    ≤ 0.1× Open3D. The compiled and the numpy kernel side by side, and the authors' C++ (docs/method.md)."""
     from scipy.spatial.transform import Rotation
 
     o3d = _open3d()
+    kernels = _kernels()
     rng = np.random.default_rng(0)
     sizes = [10, 1000, 100_000] if quick else [10, 1000, 100_000, 1_000_000]
-    echo("register(source, target) on random data, noise 1e-3 (best of 5; ratio = rotorreg / peer)")
-    header = (f"{'N':>9} {'rotorreg':>11} {'open3d':>11} {'scipy':>11} {'np-kabsch':>11} {'P.T@Q':>11} "
-              f"{'/open3d':>8} {'/scipy':>8} {'/kabsch':>8} {'/P.T@Q':>8}")
+    echo("register(source, target) on random data, noise 1e-3 (best of 5; ratio = rotorreg compiled / peer)")
+    header = (f"{'N':>9} {'compiled':>11} {'numpy':>11} {'open3d':>11} {'scipy':>11} {'np-kabsch':>11} "
+              f"{'floor':>11} {'C++ paper':>11} {'/open3d':>8} {'/floor':>8} {'/scipy':>8} {'/kabsch':>8} "
+              f"{'numpy/o3d':>9}")
     echo(header)
     rows = []
     for n in sizes:
         P, Q = _random_pair(n, rng)
-        t_ours = _best(lambda: rotorreg.register(P, Q))
+        times = {k: _with_kernel(k, lambda: _best(lambda: rotorreg.register(P, Q))) for k in kernels}
+        t_ours = times[kernels[0]]
+        t_np = times["numpy"]
         t_o3d = None
         if o3d is not None:
             est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
@@ -102,27 +131,35 @@ def bench_register(echo, quick=False):
         Pc, Qc = P - P.mean(0), Q - Q.mean(0)
         t_scipy = _best(lambda: Rotation.align_vectors(Qc, Pc))
         t_kabsch = _best(lambda: _kabsch(P, Q))
-        t_floor = _best(lambda: P.T @ Q)
-        rows.append((n, t_ours, t_o3d, t_scipy, t_kabsch, t_floor))
-        echo(f"{n:>9} {_fmt_time(t_ours):>11} {_fmt_time(t_o3d):>11} {_fmt_time(t_scipy):>11} "
-             f"{_fmt_time(t_kabsch):>11} {_fmt_time(t_floor):>11} {_ratio(t_ours, t_o3d):>8} "
-             f"{_ratio(t_ours, t_scipy):>8} {_ratio(t_ours, t_kabsch):>8} {_ratio(t_ours, t_floor):>8}")
+        Pf, Qf = P.ravel(), Q.ravel()
+        t_floor = _best(lambda: np.dot(Pf, Qf))
+        cpp = AUTHORS_CPP_US.get(n)
+        rows.append((n, t_ours, t_np, t_o3d, t_scipy, t_kabsch, t_floor))
+        echo(f"{n:>9} {_fmt_time(t_ours):>11} {_fmt_time(t_np):>11} {_fmt_time(t_o3d):>11} {_fmt_time(t_scipy):>11} "
+             f"{_fmt_time(t_kabsch):>11} {_fmt_time(t_floor):>11} {_fmt_time(None if cpp is None else cpp * 1e-6):>11} "
+             f"{_ratio(t_ours, t_o3d):>8} {_ratio(t_ours, t_floor):>8} {_ratio(t_ours, t_scipy):>8} "
+             f"{_ratio(t_ours, t_kabsch):>8} {_ratio(t_np, t_o3d):>9}")
+    echo("  targets: /open3d <= 0.3 at N = 10, 1000; /floor <= 2 and /open3d <= 0.1 at N = 1e5, 1e6")
+    echo("  (floor: one numpy.dot(P.ravel(), Q.ravel()), a single pass over both arrays; C++ paper: the authors'")
+    echo("   LARotorEstimator on this machine, estimate only, docs/method.md)")
     echo("")
-    echo("estimate_rotation by method on the same data (us per call at N=10 / ms at N=1e5):")
+    echo("estimate_rotation by method on the same data (us per call at N=10 / ms at N=1e5), per kernel:")
     P10, Q10 = _random_pair(10, rng)
     P5, Q5 = _random_pair(100_000, rng)
-    for method in rotorreg.METHODS:
-        a = _best(lambda: rotorreg.estimate_rotation(P10, Q10, method=method))
-        b = _best(lambda: rotorreg.estimate_rotation(P5, Q5, method=method))
-        echo(f"  {method:<6} {a * 1e6:8.2f} us {b * 1e3:8.3f} ms")
+    for k in kernels:
+        for method in rotorreg.METHODS:
+            a = _with_kernel(k, lambda: _best(lambda: rotorreg.estimate_rotation(P10, Q10, method=method)))
+            b = _with_kernel(k, lambda: _best(lambda: rotorreg.estimate_rotation(P5, Q5, method=method)))
+            echo(f"  {k:<8} {method:<6} {a * 1e6:8.2f} us {b * 1e3:8.3f} ms")
     echo("")
     return rows
 
 
 def bench_batch(echo, quick=False):
-    """Targets (issue 2): B = 100,000 problems of N = 10: ≤ 0.5× batched numpy SVD-Kabsch per problem,
-    ≥ 10× faster per problem than a Python loop over Open3D."""
+    """Targets (issue 10): B = 100,000 problems of N = 10: ≤ 0.15 µs per problem and ≤ 0.1× batched
+    numpy SVD-Kabsch; the authors' C++ does one in 0.13 µs (docs/method.md); ≥ 10× a Python loop over Open3D."""
     o3d = _open3d()
+    kernels = _kernels()
     rng = np.random.default_rng(1)
     B = 20_000 if quick else 100_000
     n = 10
@@ -140,14 +177,15 @@ def bench_batch(echo, quick=False):
         V[..., :, 2] *= d[..., None]
         return V @ np.swapaxes(U, -1, -2)
 
-    t_ours = _best(lambda: rotorreg.estimate_rotation(P, Q), repeat=3, target_seconds=1.0) / B
+    times = {k: _with_kernel(k, lambda: _best(lambda: rotorreg.estimate_rotation(P, Q), repeat=3,
+                                              target_seconds=1.0) / B) for k in kernels}
+    t_ours = times[kernels[0]]
     t_svd = _best(batched_kabsch, repeat=3, target_seconds=1.0) / B
     t_o3d = None
     if o3d is not None:
         est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
         idx = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
         k = 2000
-
         def loop_o3d():
             for i in range(k):
                 a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[i]))
@@ -156,8 +194,12 @@ def bench_batch(echo, quick=False):
 
         t_o3d = _best(loop_o3d, repeat=3) / k
     echo(f"batched estimate_rotation: B = {B} problems of N = {n} (time per problem)")
-    echo(f"  rotorreg batched       {_fmt_time(t_ours):>11}")
-    echo(f"  numpy batched Kabsch   {_fmt_time(t_svd):>11}   ratio rotorreg/kabsch = {_ratio(t_ours, t_svd)}")
+    for k in kernels:
+        echo(f"  rotorreg {k:<8}       {_fmt_time(times[k]):>11}   ratio /kabsch = {_ratio(times[k], t_svd)}")
+    echo(f"  numpy batched Kabsch   {_fmt_time(t_svd):>11}")
+    echo(f"  authors' C++ (one)     {_fmt_time(AUTHORS_CPP_US[10] * 1e-6):>11}   ratio rotorreg/C++ = "
+         f"{_ratio(t_ours, AUTHORS_CPP_US[10] * 1e-6)}")
+    echo("  targets: <= 0.15 us per problem and /kabsch <= 0.1")
     echo(f"  open3d Python loop     {_fmt_time(t_o3d):>11}   speed-up of rotorreg = "
          f"{'n/a' if t_o3d is None else f'{t_o3d / t_ours:.1f}x'}")
     echo("")

@@ -129,8 +129,9 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
             r = res.residuals
             passing = r[r <= c]
             c_new = 3.0 * 1.4826 * float(np.median(passing)) if passing.size >= 3 else c
-            if c_new <= 0:
-                c_new = float(np.finfo(float).eps) * (1.0 + float(np.max(np.abs(res._target))))
+            # residuals of exact data are rounding noise (a few ε·|target|): a threshold below that noise
+            # would split the inliers by the last bits of the arithmetic
+            c_new = max(c_new, 64.0 * float(np.finfo(float).eps) * (1.0 + float(np.max(np.abs(res._target)))))
             settled = abs(c_new - c) <= 0.05 * c
             c = c_new
             if settled:
