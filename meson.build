@@ -14,16 +14,27 @@ cc = meson.get_compiler('c')
 # numpy's C headers (a build requirement). Passed as -I: the .venv holding numpy may lie inside this tree.
 numpy_include = run_command(py, ['-c', 'import numpy; print(numpy.get_include())'], check: true).stdout().strip()
 
-# -ffp-contract=off: no fused multiply-add, so the estimator gives the numpy reference's bits on the same B;
-# -fopenmp-simd: the `omp simd` reductions of the moments loop vectorise (no OpenMP runtime is linked);
-# threads (pthreads) share large problems and batches between the cores, without the GIL.
-kernel_args = cc.get_supported_arguments(['-ffp-contract=off', '-fopenmp-simd', '-fno-math-errno',
-                                          '-Wno-missing-field-initializers', '-Wno-unused-parameter'])
+# kernel.c (the estimator): -ffp-contract=off, no fused multiply-add, so it gives the numpy reference's bits
+# on the same B. moments.c (the pass over the data): contraction allowed, built for the baseline and, on x86,
+# also for AVX2+FMA (the extension picks that one at import where the processor has both).
+# Threads (pthreads) share large problems and batches between the cores, without the GIL.
+common_args = cc.get_supported_arguments(['-fno-math-errno', '-Wno-missing-field-initializers',
+                                          '-Wno-unused-parameter'])
+moments_args = common_args + cc.get_supported_arguments(['-ffp-contract=fast', '-fopenmp-simd'])
+moments = [static_library('rotorreg_moments_base', 'rotorreg/_kernel/moments.c', pic: true,
+                          c_args: moments_args + ['-DMOMENTS_VARIANT=base'])]
+kernel_args = common_args + cc.get_supported_arguments(['-ffp-contract=off']) + ['-I' + numpy_include]
+if host_machine.cpu_family() in ['x86_64', 'x86'] and cc.has_multi_arguments('-mavx2', '-mfma')
+  moments += static_library('rotorreg_moments_avx2', 'rotorreg/_kernel/moments.c', pic: true,
+                            c_args: moments_args + ['-DMOMENTS_VARIANT=avx2', '-mavx2', '-mfma'])
+  kernel_args += ['-DHAVE_MOMENTS_AVX2']
+endif
 
 py.extension_module(
   '_ckernel',
   'rotorreg/_kernel/kernel.c',
-  c_args: kernel_args + ['-I' + numpy_include],
+  c_args: kernel_args,
+  link_with: moments,
   dependencies: [py.dependency(), dependency('threads')],
   install: true,
   subdir: 'rotorreg',

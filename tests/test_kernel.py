@@ -199,6 +199,25 @@ def test_float32_and_strided_inputs_need_no_copy():
         assert np.array_equal(got, ref)
 
 
+def test_baseline_and_vector_builds_of_the_moments_agree():
+    """moments.c is built for the baseline and (x86) for AVX2+FMA: both give the same moments to rounding."""
+    rng = np.random.default_rng(10)
+    P = rng.standard_normal((5, 3000, 3)) + [100.0, 0, -7]
+    Q = P[..., [1, 2, 0]] * 2.0 + 1e-3 * rng.standard_normal(P.shape)
+    W = rng.uniform(size=(5, 3000))
+    best = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
+    try:
+        CK.use_moments("baseline")
+        base = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
+    finally:
+        CK.use_moments("best")
+    for a, b in zip(best, base):
+        scale = np.abs(a[..., :11]).max()
+        assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * scale
+        assert _angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)).max() <= 1e-14
+    assert CK.MOMENTS in ("avx2", "baseline")
+
+
 def test_large_offset_all_paths_agree(use):
     """At offset 1e12, weights=None, weights=ones and the batched path give the same rotation (once 4e-8 rad
     apart): every path refines its centre by the residual mean."""

@@ -25,6 +25,8 @@
 #include <string.h>
 #include <unistd.h>
 
+#include "kernel.h"
+
 #define NEWTON_CAP 60
 #define EPS (DBL_EPSILON)
 #define SHIFT0 5.684341886080802e-14 /* 2^-44 */
@@ -34,313 +36,34 @@
 #define SQRT3 1.7320508075688772
 #define GAP_RECHECK 1e-4
 #define SVD_BELOW 1e-10
-#define BLK 256
 
 /* ---------------------------------------------------------------------------------------------------------- */
-/* moments                                                                                                    */
+/* threads and the moments variant                                                                             */
 
-typedef struct {
-    double b[9], spp, sqq, cp[3], cq[3], total;
-} moments_t;
-
-/* One problem's data: base pointers, strides in bytes (point, coordinate), element type. */
-typedef struct {
-    const char *p, *q, *w;
-    npy_intp sp0, sp1, sq0, sq1, sw;
-    int p32, q32, w32;
-    npy_intp n;
-} problem_t;
-
-/* A block of k points copied into three columns (x0, x1, x2), converted from float32 and gathered from any
- * strides: in that layout the sums below vectorise. */
-static inline void load_block(const char *base, npy_intp s0, npy_intp s1, int f32, npy_intp start, npy_intp k,
-                              double *x0, double *x1, double *x2)
-{
-    const char *a = base + start * s0;
-    if (f32) {
-        for (npy_intp i = 0; i < k; i++, a += s0) {
-            x0[i] = *(const float *)a;
-            x1[i] = *(const float *)(a + s1);
-            x2[i] = *(const float *)(a + 2 * s1);
-        }
-    } else if (s0 == 3 * (npy_intp)sizeof(double) && s1 == (npy_intp)sizeof(double)) {
-        const double *d = (const double *)a;
-        for (npy_intp i = 0; i < k; i++) {
-            x0[i] = d[3 * i];
-            x1[i] = d[3 * i + 1];
-            x2[i] = d[3 * i + 2];
-        }
-    } else {
-        for (npy_intp i = 0; i < k; i++, a += s0) {
-            x0[i] = *(const double *)a;
-            x1[i] = *(const double *)(a + s1);
-            x2[i] = *(const double *)(a + 2 * s1);
-        }
-    }
-}
-
-static inline const double *block_weights(const problem_t *pr, npy_intp start, npy_intp k, double *buf)
-{
-    const char *a = pr->w + start * pr->sw;
-    if (!pr->w32 && pr->sw == (npy_intp)sizeof(double)) return (const double *)a;
-    if (pr->w32) {
-        for (npy_intp i = 0; i < k; i++, a += pr->sw) buf[i] = *(const float *)a;
-    } else {
-        for (npy_intp i = 0; i < k; i++, a += pr->sw) buf[i] = *(const double *)a;
-    }
-    return buf;
-}
-
-/* Sums of one block of k points (columns x, y; weights w or NULL) shifted by a provisional centre (c, d):
- * out = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²]. */
-static void block_sums(npy_intp k, const double *const *x, const double *const *y, const double *w,
-                       const double *c, const double *d, double *out)
-{
-    const double *x0 = x[0], *x1 = x[1], *x2 = x[2], *y0 = y[0], *y1 = y[1], *y2 = y[2];
-    const double c0 = c[0], c1 = c[1], c2 = c[2], d0 = d[0], d1 = d[1], d2 = d[2];
-    double W = 0, r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
-    double b00 = 0, b01 = 0, b02 = 0, b10 = 0, b11 = 0, b12 = 0, b20 = 0, b21 = 0, b22 = 0, pp = 0, qq = 0;
-    if (w) {
-#pragma omp simd reduction(+ : W, r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
-        for (npy_intp i = 0; i < k; i++) {
-            const double wi = w[i];
-            const double p0 = x0[i] - c0, p1 = x1[i] - c1, p2 = x2[i] - c2;
-            const double q0 = y0[i] - d0, q1 = y1[i] - d1, q2 = y2[i] - d2;
-            const double v0 = wi * p0, v1 = wi * p1, v2 = wi * p2;
-            W += wi;
-            r0 += v0; r1 += v1; r2 += v2;
-            u0 += wi * q0; u1 += wi * q1; u2 += wi * q2;
-            b00 += v0 * q0; b01 += v0 * q1; b02 += v0 * q2;
-            b10 += v1 * q0; b11 += v1 * q1; b12 += v1 * q2;
-            b20 += v2 * q0; b21 += v2 * q1; b22 += v2 * q2;
-            pp += v0 * p0 + v1 * p1 + v2 * p2;
-            qq += wi * (q0 * q0 + q1 * q1 + q2 * q2);
-        }
-    } else {
-        W = (double)k;
-#pragma omp simd reduction(+ : r0, r1, r2, u0, u1, u2, b00, b01, b02, b10, b11, b12, b20, b21, b22, pp, qq)
-        for (npy_intp i = 0; i < k; i++) {
-            const double p0 = x0[i] - c0, p1 = x1[i] - c1, p2 = x2[i] - c2;
-            const double q0 = y0[i] - d0, q1 = y1[i] - d1, q2 = y2[i] - d2;
-            r0 += p0; r1 += p1; r2 += p2;
-            u0 += q0; u1 += q1; u2 += q2;
-            b00 += p0 * q0; b01 += p0 * q1; b02 += p0 * q2;
-            b10 += p1 * q0; b11 += p1 * q1; b12 += p1 * q2;
-            b20 += p2 * q0; b21 += p2 * q1; b22 += p2 * q2;
-            pp += p0 * p0 + p1 * p1 + p2 * p2;
-            qq += q0 * q0 + q1 * q1 + q2 * q2;
-        }
-    }
-    out[0] = W;
-    out[1] = r0; out[2] = r1; out[3] = r2; out[4] = u0; out[5] = u1; out[6] = u2;
-    out[7] = b00; out[8] = b01; out[9] = b02; out[10] = b10; out[11] = b11; out[12] = b12;
-    out[13] = b20; out[14] = b21; out[15] = b22; out[16] = pp; out[17] = qq;
-}
-
-/* Neumaier's compensated sum: the blocks' moments add up without a growing error. */
-static inline void kadd(double *s, double *c, double x)
-{
-    double t = *s + x;
-    if (fabs(*s) >= fabs(x)) *c += (*s - t) + x;
-    else *c += (x - t) + *s;
-    *s = t;
-}
-
-/* Moments of one problem in one pass over blocks of BLK points (the corrected two-pass algorithm per block,
- * without a second read of the data):
- *  - the first block is centred at its own mean (the only block read twice, from cache): that is the
- *    reference `ref`; every later block is shifted by the running mean so far (ref + e, a double: x − c is
- *    exact at large offsets), and its residual mean r = Σw(x − c)/W corrects the shift exactly;
- *  - blocks merge by Welford/Chan updates of their means as offsets from ref, so no subset far from the
- *    first points and no offset costs digits; the within-block moments add up with compensation. */
-/* The moments of points [start, end) of a problem: centred moments (sum + compensation + between-block
- * part) about the mean ref + e. */
-typedef struct {
-    double W, ref_p[3], ref_q[3], ep[3], eq[3], M[11];
-} partial_t;
-
-static void range_moments(const problem_t *pr, int centre, npy_intp start, npy_intp end, partial_t *out)
-{
-    double buf[6 * BLK], bw[BLK];
-    double *x[3] = {buf, buf + BLK, buf + 2 * BLK}, *y[3] = {buf + 3 * BLK, buf + 4 * BLK, buf + 5 * BLK};
-    double sum[11] = {0}, comp[11] = {0}, between[11] = {0};
-    double W = 0.0, ref_p[3] = {0, 0, 0}, ref_q[3] = {0, 0, 0}, ep[3] = {0, 0, 0}, eq[3] = {0, 0, 0};
-    int first = 1;
-    for (npy_intp s = start; s < end; s += BLK) {
-        npy_intp k = end - s < BLK ? end - s : BLK;
-        load_block(pr->p, pr->sp0, pr->sp1, pr->p32, s, k, x[0], x[1], x[2]);
-        load_block(pr->q, pr->sq0, pr->sq1, pr->q32, s, k, y[0], y[1], y[2]);
-        const double *w = pr->w ? block_weights(pr, s, k, bw) : NULL;
-        double c[3] = {0, 0, 0}, d[3] = {0, 0, 0}, o[18];
-        if (centre && !first) {
-            for (int i = 0; i < 3; i++) {
-                c[i] = ref_p[i] + ep[i];
-                d[i] = ref_q[i] + eq[i];
-            }
-        } else if (centre) {           /* the first block: its plain mean as the provisional centre */
-            double t = 0;
-            for (npy_intp i = 0; i < k; i++) {
-                double wi = w ? w[i] : 1.0;
-                t += wi;
-                for (int j = 0; j < 3; j++) {
-                    c[j] += wi * x[j][i];
-                    d[j] += wi * y[j][i];
-                }
-            }
-            if (t > 0)
-                for (int j = 0; j < 3; j++) {
-                    c[j] /= t;
-                    d[j] /= t;
-                }
-            else
-                for (int j = 0; j < 3; j++) c[j] = d[j] = 0.0;
-        }
-        block_sums(k, (const double *const *)x, (const double *const *)y, w, c, d, o);
-        double Wb = o[0];
-        if (!centre || !(Wb > 0)) {
-            for (int i = 0; i < 11; i++) kadd(&sum[i], &comp[i], o[7 + i]);
-            W += Wb;
-            continue;
-        }
-        double r[3], u[3];
-        for (int i = 0; i < 3; i++) {
-            r[i] = o[1 + i] / Wb;
-            u[i] = o[4 + i] / Wb;
-        }
-        /* the block's moments about its exact mean c + r */
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) kadd(&sum[3 * i + j], &comp[3 * i + j], o[7 + 3 * i + j] - Wb * r[i] * u[j]);
-        kadd(&sum[9], &comp[9], o[16] - Wb * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]));
-        kadd(&sum[10], &comp[10], o[17] - Wb * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]));
-        if (first) {
-            memcpy(ref_p, c, sizeof ref_p);
-            memcpy(ref_q, d, sizeof ref_q);
-            memcpy(ep, r, sizeof ep);
-            memcpy(eq, u, sizeof eq);
-            W = Wb;
-            first = 0;
-            continue;
-        }
-        /* Welford/Chan: merge the block's mean, as an offset from ref, into the running mean */
-        double Wn = W + Wb, f = Wb / Wn, g = W * Wb / Wn, dp[3], dq[3];
-        for (int i = 0; i < 3; i++) {
-            dp[i] = ((c[i] - ref_p[i]) + r[i]) - ep[i];
-            dq[i] = ((d[i] - ref_q[i]) + u[i]) - eq[i];
-        }
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) between[3 * i + j] += g * dp[i] * dq[j];
-        between[9] += g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
-        between[10] += g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
-        for (int i = 0; i < 3; i++) {
-            ep[i] += f * dp[i];
-            eq[i] += f * dq[i];
-        }
-        W = Wn;
-    }
-    for (int i = 0; i < 11; i++) out->M[i] = (sum[i] + comp[i]) + between[i];
-    memcpy(out->ref_p, ref_p, sizeof ref_p);
-    memcpy(out->ref_q, ref_q, sizeof ref_q);
-    memcpy(out->ep, ep, sizeof ep);
-    memcpy(out->eq, eq, sizeof eq);
-    out->W = W;
-}
-
-/* Chan's merge of the moments of two ranges (a <- a + b), the mean difference taken between references. */
-static void merge_partial(partial_t *a, const partial_t *b, int centre)
-{
-    if (!centre || !(b->W > 0) || !(a->W > 0)) {
-        for (int i = 0; i < 11; i++) a->M[i] += b->M[i];
-        if (centre && !(a->W > 0)) {
-            memcpy(a->ref_p, b->ref_p, sizeof a->ref_p);
-            memcpy(a->ref_q, b->ref_q, sizeof a->ref_q);
-            memcpy(a->ep, b->ep, sizeof a->ep);
-            memcpy(a->eq, b->eq, sizeof a->eq);
-        }
-        a->W += b->W;
-        return;
-    }
-    double Wn = a->W + b->W, f = b->W / Wn, g = a->W * b->W / Wn, dp[3], dq[3];
-    for (int i = 0; i < 3; i++) {
-        dp[i] = (b->ref_p[i] - a->ref_p[i]) + (b->ep[i] - a->ep[i]);
-        dq[i] = (b->ref_q[i] - a->ref_q[i]) + (b->eq[i] - a->eq[i]);
-    }
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) a->M[3 * i + j] += b->M[3 * i + j] + g * dp[i] * dq[j];
-    a->M[9] += b->M[9] + g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
-    a->M[10] += b->M[10] + g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
-    for (int i = 0; i < 3; i++) {
-        a->ep[i] += f * dp[i];
-        a->eq[i] += f * dq[i];
-    }
-    a->W = Wn;
-}
-
-static void finish_moments(const partial_t *a, moments_t *m)
-{
-    memcpy(m->b, a->M, 9 * sizeof(double));
-    m->spp = a->M[9];
-    m->sqq = a->M[10];
-    for (int i = 0; i < 3; i++) {
-        m->cp[i] = a->ref_p[i] + a->ep[i];
-        m->cq[i] = a->ref_q[i] + a->eq[i];
-    }
-    m->total = a->W;
-}
-
-/* Threads for large work: the machine's cores, at most MAX_THREADS, one per PER_THREAD points at least. */
-#define MAX_THREADS 8
 #define PER_THREAD 65536
+static long cores = 1;         /* set at import */
 
-static long cores = 1;      /* set at import */
-
-static int thread_count(npy_intp work)
+int thread_count(kidx_t work)
 {
     if (work < 2 * PER_THREAD) return 1;
-    npy_intp t = work / PER_THREAD;
+    kidx_t t = work / PER_THREAD;
     if (t > cores) t = cores;
     if (t > MAX_THREADS) t = MAX_THREADS;
     return t < 1 ? 1 : (int)t;
 }
 
-typedef struct {
-    const problem_t *pr;
-    int centre;
-    npy_intp start, end;
-    partial_t part;
-} range_job_t;
+static void (*problem_moments)(const problem_t *, int, moments_t *) = problem_moments_base;
 
-static void *range_job(void *arg)
+static const char *choose_moments(void)
 {
-    range_job_t *j = (range_job_t *)arg;
-    range_moments(j->pr, j->centre, j->start, j->end, &j->part);
-    return NULL;
-}
-
-static void problem_moments(const problem_t *pr, int centre, moments_t *m)
-{
-    int nt = thread_count(pr->n);
-    range_job_t jobs[MAX_THREADS];
-    if (nt > 1) {              /* split at block boundaries, merge in order */
-        npy_intp blocks = (pr->n + BLK - 1) / BLK;
-        pthread_t tid[MAX_THREADS];
-        int started[MAX_THREADS] = {0};
-        for (int t = 0; t < nt; t++) {
-            jobs[t].pr = pr;
-            jobs[t].centre = centre;
-            jobs[t].start = (blocks * t / nt) * BLK;
-            jobs[t].end = t == nt - 1 ? pr->n : (blocks * (t + 1) / nt) * BLK;
-            if (t > 0) started[t] = pthread_create(&tid[t], NULL, range_job, &jobs[t]) == 0;
-        }
-        range_job(&jobs[0]);
-        for (int t = 1; t < nt; t++) {
-            if (started[t]) pthread_join(tid[t], NULL);
-            else range_job(&jobs[t]);
-            merge_partial(&jobs[0].part, &jobs[t].part, centre);
-        }
-    } else {
-        range_moments(pr, centre, 0, pr->n, &jobs[0].part);
+#if defined(HAVE_MOMENTS_AVX2) && defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+        problem_moments = problem_moments_avx2;
+        return "avx2";
     }
-    finish_moments(&jobs[0].part, m);
+#endif
+    return "baseline";
 }
 
 /* ---------------------------------------------------------------------------------------------------------- */
@@ -1023,7 +746,26 @@ static PyObject *py_register_single(PyObject *self, PyObject *args)
     return Py_BuildValue("NNdNdiNNdd", R, t, s, q, row[O_GAP], (int)row[O_ITS], cp, cq, row[O_MU1], row[O_SPP]);
 }
 
+static PyObject *py_use_moments(PyObject *self, PyObject *args)
+{
+    const char *name;
+    if (!PyArg_ParseTuple(args, "s", &name)) return NULL;
+    if (strcmp(name, "baseline") == 0) {
+        problem_moments = problem_moments_base;
+        Py_RETURN_NONE;
+    }
+    if (strcmp(name, "best") == 0) {
+        choose_moments();
+        Py_RETURN_NONE;
+    }
+    PyErr_SetString(PyExc_ValueError, "use_moments: expected 'baseline' or 'best'");
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
+    {"use_moments", py_use_moments, METH_VARARGS,
+     "use_moments('baseline' | 'best'): the moments loop built for the baseline, or the best the processor runs "
+     "(tests)"},
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},
@@ -1039,9 +781,11 @@ PyMODINIT_FUNC PyInit__ckernel(void)
     import_array();
     cores = sysconf(_SC_NPROCESSORS_ONLN);
     if (cores < 1) cores = 1;
+    const char *variant = choose_moments();
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
     PyModule_AddIntConstant(m, "WIDTH", O_WIDTH);
-    PyModule_AddIntConstant(m, "BLOCK", BLK);
+    PyModule_AddIntConstant(m, "BLOCK", KERNEL_BLOCK);
+    PyModule_AddStringConstant(m, "MOMENTS", variant);
     return m;
 }
