@@ -521,7 +521,12 @@ static void problem_at(PyArrayObject *P, PyArrayObject *Q, PyArrayObject *W, int
     const npy_intp *shape = PyArray_DIMS(P);
     const char *p = PyArray_BYTES(P), *q = PyArray_BYTES(Q), *w = W ? PyArray_BYTES(W) : NULL;
     int wnd = W ? PyArray_NDIM(W) : 0;
-    for (int d = nb - 1; d >= 0; d--) {
+    if (nb == 1) {          /* one batch axis (the usual case): no index arithmetic */
+        p += i * PyArray_STRIDE(P, 0);
+        q += i * PyArray_STRIDE(Q, 0);
+        if (W && wnd > 1) w += i * PyArray_STRIDE(W, 0);
+    }
+    for (int d = nb == 1 ? -1 : nb - 1; d >= 0; d--) {
         npy_intp k = i % shape[d];
         i /= shape[d];
         p += k * PyArray_STRIDE(P, d);

@@ -254,8 +254,50 @@ static void *range_job(void *arg)
     return NULL;
 }
 
+/* A small contiguous float64 problem without weights (a batch member): the same corrected two-pass sums as
+ * one block, with no block machinery. */
+#define SMALL 32
+
+static void small_moments(const problem_t *pr, int centre, moments_t *m)
+{
+    const double *x = (const double *)pr->p, *y = (const double *)pr->q;
+    const kidx_t n = pr->n;
+    double c[3] = {0, 0, 0}, d[3] = {0, 0, 0}, o[18];
+    if (centre) {
+        double s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0;
+        for (kidx_t i = 0; i < n; i++) {
+            s0 += x[3 * i]; s1 += x[3 * i + 1]; s2 += x[3 * i + 2];
+            t0 += y[3 * i]; t1 += y[3 * i + 1]; t2 += y[3 * i + 2];
+        }
+        c[0] = s0 / n; c[1] = s1 / n; c[2] = s2 / n;
+        d[0] = t0 / n; d[1] = t1 / n; d[2] = t2 / n;
+    }
+    block_sums(n, x, y, NULL, c, d, o);
+    double W = o[0], r[3] = {0, 0, 0}, u[3] = {0, 0, 0};
+    if (centre)
+        for (int i = 0; i < 3; i++) {
+            r[i] = o[1 + i] / W;
+            u[i] = o[4 + i] / W;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) m->b[3 * i + j] = o[7 + 3 * i + j] - W * r[i] * u[j];
+    m->spp = o[16] - W * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+    m->sqq = o[17] - W * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+    for (int i = 0; i < 3; i++) {
+        m->cp[i] = c[i] + r[i];
+        m->cq[i] = d[i] + u[i];
+    }
+    m->total = W;
+}
+
 void problem_moments(const problem_t *pr, int centre, moments_t *m)
 {
+    if (pr->n <= SMALL && !pr->w && !pr->p32 && !pr->q32 && pr->sp0 == 3 * (kidx_t)sizeof(double)
+        && pr->sp1 == (kidx_t)sizeof(double) && pr->sq0 == 3 * (kidx_t)sizeof(double)
+        && pr->sq1 == (kidx_t)sizeof(double)) {
+        small_moments(pr, centre, m);
+        return;
+    }
     int nt = thread_count(pr->n);
     range_job_t jobs[MAX_THREADS];
     if (nt > 1) {              /* split at block boundaries, merge in order */
