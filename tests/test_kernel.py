@@ -295,6 +295,14 @@ def test_fast_path_matches_the_general_path(use):
         assert fast.scale == pytest.approx(slow.scale, rel=1e-15)
         assert np.allclose(fast.translation, slow.translation, rtol=0, atol=1e-13)
         assert fast.to_dict()["metrics"] == pytest.approx(slow.to_dict()["metrics"], rel=1e-9, abs=1e-14)
+    big = rng.standard_normal((40, 7))
+    views = [(big[::2, 1:4], big[1::2, 4:7]), (np.asfortranarray(P), np.asfortranarray(Q)),
+             (P.astype(">f8"), Q.astype(">f8")), (P.astype(np.float32), Q.astype(np.float32))]
+    for a, b in views:      # strided, Fortran order, big-endian, float32: the same as a contiguous copy
+        ref = rotorreg.register(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64))
+        got = rotorreg.register(a, b)
+        assert _angle(got.rotation, ref.rotation) <= 1e-15
+        assert np.allclose(got.translation, ref.translation, rtol=0, atol=1e-14)
     with pytest.raises(rotorreg.DegenerateError):
         rotorreg.register(np.zeros((5, 3)) + [0, 0, 1] * np.arange(5)[:, None], np.ones((5, 3)))
     with pytest.raises(rotorreg.InputError, match="NaN"):

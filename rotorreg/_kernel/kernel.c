@@ -507,7 +507,8 @@ static int is_real(PyArrayObject *a)
 /* a float64 or float32 array as it is (any strides), else a float64 copy */
 static PyArrayObject *as_real(PyObject *o)
 {
-    if (PyArray_Check(o) && is_real((PyArrayObject *)o) && PyArray_ISNOTSWAPPED((PyArrayObject *)o)) {
+    if (PyArray_Check(o) && is_real((PyArrayObject *)o) && PyArray_ISNOTSWAPPED((PyArrayObject *)o)
+        && PyArray_ISALIGNED((PyArrayObject *)o)) {
         Py_INCREF(o);
         return (PyArrayObject *)o;
     }
