@@ -1,16 +1,17 @@
 /* rotorreg._ckernel: the compiled core of the rotor estimator.
  *
  * The same algorithm as the numpy reference (rotorreg/rotor.py, rotorreg/registration.py), written once in C:
- *   - moments: weighted sums, centroids, cross-covariance B = sum w p q^T, sums of squares, in one pass over the
- *     data. The pass runs over blocks of BLK points: each block is copied (converted from float32, any strides)
- *     into a small contiguous buffer, centred at its own mean with a residual correction (the corrected two-pass
- *     algorithm inside the block, in cache), and the blocks are merged by Welford/Chan updates of their means
- *     relative to the first block's mean. So no centre has to be guessed and no offset costs digits.
+ *   - moments (moments.c): weighted sums, centroids, cross-covariance B = sum w p q^T, sums of squares, in one
+ *     read of the data, over blocks of 256 points used in place (or converted from float32 / gathered from other
+ *     strides into a buffer): the first block centred at its mean, every later one at the running mean, each
+ *     corrected by its residual mean, merged by Welford/Chan updates of the block means as offsets from the
+ *     first; so no centre has to be guessed and no offset or far subset costs digits;
  *   - the singularity-free rotor estimate (rotor_from_covariance), operation for operation as in rotor.py, so
- *     that on the same B both give the same bits (contraction into FMA is off: see meson.build);
+ *     that on the same B both give the same bits (contraction into FMA is off here: see meson.build);
  *   - the degeneracy g_H, rechecked with a Jacobi eigen-solver where polynomial roots lose accuracy;
- *   - near-multiple top eigenvalues: the eigenvector from Jacobi; g_H < 1e-10: SVD-Kabsch (one-sided Jacobi);
- *   - the loop over a batch, without the GIL.
+ *   - near-multiple top eigenvalues: Jacobi's eigenvector where its residual is smaller; g_H < 1e-10:
+ *     SVD-Kabsch of B (one-sided Jacobi);
+ *   - the loop over a batch and large problems, without the GIL, shared between the cores (pthreads).
  * Equations: docs/method.md, paper eqs. 3.5, 5.3, 7.1, Algorithm 1.
  */
 #define _POSIX_C_SOURCE 200809L
