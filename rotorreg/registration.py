@@ -11,8 +11,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .errors import DegenerateError, InputError, NonFiniteError
-from .estimators import ESTIMATORS
+from . import kernel as _kernel
+from .errors import DegenerateError, EstimationError, InputError, NonFiniteError
+from .estimators import ESTIMATORS, CovarianceEstimate
 from .transform import Transform, quaternion_to_matrix, real_array, rotation_entries
 
 __all__ = [
@@ -119,7 +120,11 @@ class _Moments:
     ``Σ w|q̃|²``, the centroids (``p̃ = p − p̄`` when centred) and the total weight. Values are in the
     units of the data divided by ``2**exp_p`` (source) and ``2**exp_q`` (target)."""
 
-    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q")
+    __slots__ = ("b", "spp", "sqq", "cp", "cq", "total", "exp_p", "exp_q", "est", "rescale")
+
+    def __init__(self):
+        self.est = None     # the compiled kernel's rotor estimate, computed with the moments
+        self.rescale = None     # the compiled kernel's verdict of _needs_rescale
 
 
 def _small_gram(P, Q, w, centre):
@@ -127,8 +132,8 @@ def _small_gram(P, Q, w, centre):
 
     The data are copied once into a ``(6, N)`` array: in that layout numpy's reductions and
     broadcasting run over long contiguous rows, several times faster than over ``(N, 6)``.
-    Unweighted centroids come from numpy's pairwise row sums (accurate to a few ulps); weighted ones
-    from a dot product, refined by the residual mean of the centred rows.
+    Centroids come from numpy's pairwise row sums (weighted: a dot product), refined by the residual mean
+    of the centred rows (the corrected two-pass algorithm), on every path alike.
     """
     n = P.shape[0]
     X = np.empty((6, n))
@@ -140,7 +145,9 @@ def _small_gram(P, Q, w, centre):
         if centre:
             c = X.sum(axis=1) / total
             X -= c[:, None]
-            cs = c.tolist()
+            r = X.sum(axis=1) / total
+            X -= r[:, None]
+            cs = (c + r).tolist()
         G = (X @ X.T).tolist()
     else:
         total = float(w.sum())
@@ -165,13 +172,17 @@ def _moments_single(P, Q, w, centre):
         if sums is not None:
             m.cp, m.cq = np.array(sums[:3]), np.array(sums[3:])
         return m
-    # Large N: one pass over cache-sized chunks of the flat (3N,) arrays, shifted by a provisional centre
-    # (the mean of a strided sample) into reused buffers, with strided BLAS dot products. Fresh (N, 3)
-    # temporaries (page faults), (N, 3) broadcasting and small-by-long gemm are several times slower.
+    # Large N: a pass over cache-sized chunks of the flat (3N,) arrays, shifted by a provisional centre
+    # (the plain mean: a strided sample's can miss a far subset and cost digits) into reused buffers, with
+    # strided BLAS dot products; the residual mean corrects the centre. Fresh (N, 3) temporaries (page
+    # faults), (N, 3) broadcasting and small-by-long gemm are several times slower.
     m.total = float(n) if w is None else float(w.sum())
-    step = max(1, n // 1024)
-    c0 = P[::step].mean(axis=0) if centre else np.zeros(3)
-    d0 = Q[::step].mean(axis=0) if centre else np.zeros(3)
+    if not centre:
+        c0 = d0 = np.zeros(3)
+    elif w is None:
+        c0, d0 = P.mean(axis=0), Q.mean(axis=0)
+    else:
+        c0, d0 = (w @ P) / m.total, (w @ Q) / m.total
     Pf, Qf = P.reshape(-1), Q.reshape(-1)
     size = min(n, _CHUNK)
     tp, tq = np.tile(c0, size), np.tile(d0, size)
@@ -213,22 +224,24 @@ def _moments_single(P, Q, w, centre):
 def _moments_batch(P, Q, w, centre):
     m = _Moments()
     m.exp_p = m.exp_q = 0
+    def mean(A):
+        if w is None:
+            return A.mean(axis=-2)
+        return np.einsum("...n,...nk->...k", w, A) / m.total[..., None]
+
+    m.total = np.full(P.shape[:-2], float(P.shape[-2])) if w is None else w.sum(axis=-1)
+    if centre:      # the mean, refined by the residual mean of the centred points (corrected two-pass)
+        c, d = mean(P), mean(Q)
+        P = P - c[..., None, :]
+        Q = Q - d[..., None, :]
+        r, u = mean(P), mean(Q)
+        P -= r[..., None, :]
+        Q -= u[..., None, :]
+        m.cp, m.cq = c + r, d + u
     if w is None:
-        m.total = np.full(P.shape[:-2], float(P.shape[-2]))
-        if centre:
-            m.cp = P.mean(axis=-2)
-            m.cq = Q.mean(axis=-2)
-            P = P - m.cp[..., None, :]
-            Q = Q - m.cq[..., None, :]
         Qw = Q
         ww = 1.0
     else:
-        m.total = w.sum(axis=-1)
-        if centre:
-            m.cp = np.einsum("...n,...nk->...k", w, P) / m.total[..., None]
-            m.cq = np.einsum("...n,...nk->...k", w, Q) / m.total[..., None]
-            P = P - m.cp[..., None, :]
-            Q = Q - m.cq[..., None, :]
         Qw = Q * w[..., None]
         ww = w
     B = np.swapaxes(P, -1, -2) @ Qw
@@ -242,8 +255,37 @@ def _moments_batch(P, Q, w, centre):
     return m
 
 
+def _moments_compiled(kernel, P, Q, w, centre, estimate):
+    """Moments (and with ``estimate`` the rotor estimate) of every problem from the compiled kernel's one
+    blocked pass (rotorreg/_kernel/kernel.c): the first block of 256 points centred at its mean, the others at
+    the running mean, each corrected by its residual mean and merged by Welford updates, so every path
+    centres as accurately as a two-pass sum."""
+    rows, m_rescale, ok = kernel.solve(P, Q, w, centre, estimate)
+    m = _Moments()
+    m.exp_p = m.exp_q = 0
+    m.rescale = m_rescale
+    if P.ndim == 2:
+        r = rows.tolist()
+        m.b, m.spp, m.sqq, m.total = tuple(r[:9]), r[9], r[10], r[17]
+        m.cp, m.cq = rows[11:14], rows[14:17]
+        if estimate:
+            m.est = CovarianceEstimate(tuple(r[18:22]), r[22], r[23], int(r[24]), rows[26:35].reshape(3, 3))
+    else:
+        m.b = tuple(np.moveaxis(rows[..., :9], -1, 0))
+        m.spp, m.sqq, m.total = rows[..., 9], rows[..., 10], rows[..., 17]
+        m.cp, m.cq = rows[..., 11:14], rows[..., 14:17]
+        if estimate:    # the quaternions as one (..., 4) array: no per-component stacking
+            m.est = CovarianceEstimate(rows[..., 18:22], rows[..., 22], rows[..., 23], rows[..., 24].astype(np.int64),
+                                       rows[..., 26:35].reshape(rows.shape[:-1] + (3, 3)))
+    if estimate and not ok and not m_rescale:
+        raise EstimationError("the rotor estimator found no positive-definite shift (non-finite data?)")
+    return m
+
+
 def _needs_rescale(m) -> bool:
     """True where the sums of squares or ``B`` over- or underflowed (or NaN/Inf came in)."""
+    if m.rescale is not None:       # the compiled kernel checked already
+        return m.rescale
     if isinstance(m.spp, float):
         total = m.spp + m.sqq + sum(m.b)
         if not math.isfinite(total):
@@ -257,10 +299,16 @@ def _needs_rescale(m) -> bool:
     return bool(((squares < _TINY) | (squares > _HUGE)).any())
 
 
-def _moments(P, Q, w, centre):
-    """Moments with validity checks; data too large or small for squares is rescaled by powers of 2."""
+def _moments(P, Q, w, centre, method=None):
+    """Moments with validity checks; data too large or small for squares is rescaled by powers of 2.
+    With the compiled kernel and ``method="rotor"`` the estimate comes with them (``m.est``)."""
     single = P.ndim == 2
-    compute = _moments_single if single else _moments_batch
+    kernel = _kernel.compiled()
+    if kernel is not None:
+        def compute(P, Q, w, centre):
+            return _moments_compiled(kernel, P, Q, w, centre, method == "rotor")
+    else:
+        compute = _moments_single if single else _moments_batch
     with np.errstate(over="ignore", invalid="ignore"):   # NaN/Inf and overflow are detected below
         m = compute(P, Q, w, centre)
     if not _needs_rescale(m):
@@ -285,6 +333,8 @@ def _moments(P, Q, w, centre):
 
 def _run_method(method, m):
     """The estimator of ``method`` (from :data:`~rotorreg.estimators.ESTIMATORS`) on the moments ``m``."""
+    if m.est is not None:           # the compiled kernel estimated with the moments
+        return m.est
     return ESTIMATORS[method].solve(m.b, m.spp, m.sqq, isinstance(m.spp, float))
 
 
@@ -349,6 +399,8 @@ def _rotation_matrix(q, single, R=None):
 
 
 def _quaternion_array(q, single):
+    if isinstance(q, np.ndarray):       # the compiled kernel's (..., 4) array already
+        return q
     return np.array(q) if single else np.stack(q, axis=-1)
 
 
@@ -490,7 +542,7 @@ def estimate_rotation(source: ArrayLike, target: ArrayLike, weights: ArrayLike |
     _check_method(method)
     _check_flag("allow_degenerate", allow_degenerate)
     single = P.ndim == 2
-    est = _run_method(method, _moments(P, Q, w, centre=False))
+    est = _run_method(method, _moments(P, Q, w, centre=False, method=method))
     _check_degeneracy(est.gap, allow_degenerate, P, w, single, centred=False)
     iterations = int(est.iterations) if single else np.asarray(est.iterations, dtype=np.int64)
     return RotationEstimate(_quaternion_array(est.quaternion, single), est.rotation, est.gap, iterations, method)
@@ -512,8 +564,9 @@ class Registration(Transform):
 
     @classmethod
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
-              centroid_source, centroid_target, source, target, weights):
+              centroid_source, centroid_target, source, target, weights, kernel="numpy"):
         self = object.__new__(cls)
+        self.kernel = kernel
         self.rotation = rotation
         self.translation = translation
         self.scale = scale
@@ -594,6 +647,7 @@ class Registration(Transform):
             "degeneracy": float(self.degeneracy),
             "well_determined": bool(self.well_determined),
             "iterations": int(self.iterations),
+            "kernel": self.kernel,
         }
         d["method"] = self.method
         if self.robust is not None:
@@ -663,6 +717,10 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     >>> bool(np.allclose(res.matrix[:3, 3], [1, 2, 3])), res.rmse < 1e-12
     (True, True)
     """
+    if weights is None and method == "rotor" and robust is None and inlier_threshold is None:
+        fast = _register_fast(source, target, scale, allow_degenerate)
+        if fast is not None:
+            return fast
     P, Q, w = _validate(source, target, weights)
     _check_method(method)
     _check_flag("scale", scale)
@@ -691,10 +749,26 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     return res
 
 
+def _register_fast(source, target, scale, allow_degenerate):
+    """One float64 (N, 3) pair without weights: validation, moments, estimate and transform in one call of
+    the compiled kernel; ``None`` where the general path must run (no kernel, another input, NaN, sums out of
+    range, a degenerate problem: that path then gives the error or the rescaled answer)."""
+    kernel = _kernel.compiled()
+    if kernel is None or (scale is not True and scale is not False) or \
+            (allow_degenerate is not True and allow_degenerate is not False):
+        return None
+    out = kernel.register_single(source, target, scale)
+    if out is None or not (allow_degenerate or out[4] >= DEGENERATE_BELOW):
+        return None
+    R, t, s, q, gap, iterations, cp, cq = out[:8]
+    return Registration._make(R, t, s, q, degeneracy=gap, iterations=iterations, method="rotor", centroid_source=cp,
+                              centroid_target=cq, source=source, target=target, weights=None, kernel="compiled")
+
+
 def _register_arrays(P, Q, w, scale, method) -> Registration:
     """:func:`register` on validated float64 arrays, degenerate or not (the caller decides)."""
     single = P.ndim == 2
-    m = _moments(P, Q, w, centre=True)
+    m = _moments(P, Q, w, centre=True, method=method)
     est = _run_method(method, m)
     q, mu1, gap, its = est.quaternion, est.mu1, est.gap, est.iterations
     R = _rotation_matrix(q, single, est.rotation)
@@ -717,4 +791,5 @@ def _register_arrays(P, Q, w, scale, method) -> Registration:
         R, t, s, _quaternion_array(q, single),
         degeneracy=gap, iterations=iterations, method=method,
         centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w,
+        kernel=_kernel.kernel_name(),
     )
