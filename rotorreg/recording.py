@@ -57,6 +57,7 @@ __all__ = [
     "default_up",
     "check_up",
     "global_shift",
+    "prepare_batch_pair",
     "UP_AXES",
     "FORMAT_UP",
     "DEFAULT_MAX_POINTS",
@@ -592,11 +593,16 @@ def _diagonal(bounds) -> float:
 
 
 class _Pair:
-    """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame)."""
+    """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame).
+
+    With ``place=False`` the pair is only *prepared*: everything that does not depend on the shift (the
+    subsampled points, colours, residual histogram, metrics, summary rows), small enough to pickle;
+    :meth:`place` then decides the shift (a batch worker prepares, the batch's parent places).
+    """
 
     def __init__(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
                  inliers=None, max_lines=2000, max_points=DEFAULT_MAX_POINTS, up="z", shift=None,
-                 previous_shift=None, residual_range=None, summary=None, title=None):
+                 previous_shift=None, residual_range=None, summary=None, title=None, place=True):
         src = np.asarray(source, dtype=np.float64)
         tgt = np.asarray(target, dtype=np.float64)
         if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
@@ -637,20 +643,13 @@ class _Pair:
             self.faces.append(None if faces is None or self.subsampled else _faces(faces, len(pts)))
         self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
 
-        # the shift, and everything in the shifted frame
+        # the bounds and the aligned points (unshifted: the shift is decided by :meth:`place`)
         sb, tb = _cloud_bounds(S), _cloud_bounds(Q)
         bounds_st = _merge(sb, tb)
-        if shift is not None:
-            self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
-        else:
-            self.shift = _shift_for(bounds_st, previous_shift)
         with np.errstate(invalid="ignore", over="ignore"):
             A = np.einsum("ij,kj->ik", S, s * R) + t
-        sh = self.shift
-        self.S, self.Q, self.A = (np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
-                                  for X in (S, Q, A))
-        self.bounds = None if bounds_st is None else (bounds_st[0] - sh, bounds_st[1] - sh)
-        self._abounds = None if (ab := _cloud_bounds(A)) is None else (ab[0] - sh, ab[1] - sh)
+        self._S64, self._Q64, self._A64 = S, Q, A
+        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, _cloud_bounds(A)
 
         # residual scale
         size = _diagonal(tb) or _diagonal(bounds_st)
@@ -665,23 +664,47 @@ class _Pair:
             raise InputError(f"expected `residual_range` > 0, got {residual_range}")
         self.colors = residual_colors(m, vmax=self.vmax)
         self.inliers = None if inliers is None else pick(inliers)
-        self.mags, self.all_inliers = mags, inliers
 
         # correspondences: drawn from the source in its own pose to the target
         li = _even_subsample(self.k, int(max_lines))
         self.line_idx = li
         # axes of the source frame at its centroid, and mapped by T
-        c = _centroid(S)
+        c = self._c = _centroid(S)
         self.axis_length = 0.2 * (_diagonal(sb) or 1.0)
-        self._sb, self._tb = (None if b is None else (b[0] - sh, b[1] - sh) for b in (sb, tb))
-        self.c_src = c - sh
         self.offset = _centroid(Q) - c   # source → target, in *before*
         with np.errstate(invalid="ignore", over="ignore"):
-            self.c_al = s * (R @ c) + t - sh
+            self._c_al64 = s * (R @ c) + t
         self.R, self.t, self.s = R, t, s
-        self.transform = transform
         self.size = size
         self.summary, self.title = summary, title
+        # what the residuals give (the full arrays are not kept: a prepared pair is sent between processes)
+        fin = mags[np.isfinite(mags)]
+        rmse = getattr(transform, "rmse", None)
+        self.rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
+        self.max = float(fin.max()) if fin.size else None
+        self.degeneracy = getattr(transform, "degeneracy", None)
+        self.inlier_fraction = None if inliers is None else float(inliers.mean())
+        self._scale_fields = self._scale(mags, inliers)
+        self._md = self._markdown_rows(transform, fin, inliers)
+        if place:
+            self.place(shift, previous_shift)
+
+    def place(self, shift=None, previous_shift=None) -> "_Pair":
+        """Decide the shift (``shift``, else :func:`global_shift` of the pair kept at ``previous_shift``) and
+        make the logged arrays, float32 in the shifted frame. Once; returns ``self``."""
+        if shift is not None:
+            self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
+        else:
+            self.shift = _shift_for(self._st, previous_shift)
+        sh = self.shift
+        self.S, self.Q, self.A = (np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
+                                  for X in (self._S64, self._Q64, self._A64))
+        moved = (lambda b: None if b is None else (b[0] - sh, b[1] - sh))
+        self.bounds, self._abounds, self._sb, self._tb = map(moved, (self._st, self._ab64, self._sb64, self._tb64))
+        self.c_src = self._c - sh
+        self.c_al = self._c_al64 - sh
+        del self._S64, self._Q64, self._A64
+        return self
 
     # --- logging ---------------------------------------------------------------------------
     def fields(self) -> list:
@@ -724,7 +747,7 @@ class _Pair:
         out.append(("scene/axes/aligned", "Arrows3D", {"origins": np.tile(self.c_al, (3, 1)), "vectors": M.T,
                                                        "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
         out += self._labels()
-        out += self._scale()
+        out += self._scale_fields
         out.append(("summary", "TextDocument", {"text": [self.markdown()], "media_type": ["text/markdown"]}))
         return out
 
@@ -756,15 +779,15 @@ class _Pair:
                 ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
                                                     "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self):
+    def _scale(self, mags, all_inliers):
         """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
         nb, vmax = _HIST_BINS, self.vmax
         width, height = 3.0, 1.0
         bw = width / (nb + 1)
-        m = self.mags
+        m = mags
         fin = np.isfinite(m)
-        if self.all_inliers is not None:
-            over, m = int((~self.all_inliers).sum()), m[self.all_inliers & fin]
+        if all_inliers is not None:
+            over, m = int((~all_inliers).sum()), m[all_inliers & fin]
             over_color, over_label = OUTLIER_COLOR, "outliers"
         else:
             over, m = int((m[fin] > vmax).sum()), m[fin]
@@ -796,22 +819,16 @@ class _Pair:
                 ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
                                                   "radii": [0.01], "show_labels": [True]})]
 
-    def markdown(self) -> str:
-        T = self.transform
+    def _markdown_rows(self, T, fin, all_inliers) -> tuple:
+        """The summary rows before and after the shift's (which :meth:`markdown` adds), as ``(head, tail)``."""
         axis, angle = T.axis_angle
-        rows = []
-        if self.title:
-            rows.append(("pair", str(self.title)))
-        rows += [
+        rows = [
             ("source", f"blue {_rgb(SOURCE_COLOR)}, in its own pose (*before*)"),
             ("target", f"orange {_rgb(TARGET_COLOR)}; dimmed under the aligned points in *after*"),
             ("aligned", f"T(source), coloured by residual: teal 0 → yellow ≥ {_fmt(self.vmax)}"
              + ("; outliers magenta" if self.inliers is not None else "")),
         ]
-        m = self.mags
-        fin = m[np.isfinite(m)]
-        rmse = getattr(T, "rmse", None)
-        rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
+        rmse = self.rmse
         before = getattr(T, "rmse_before", None)
         rows.append(("rmse", (f"before {_fmt(before)} → " if before is not None else "")
                      + (f"after **{_fmt(rmse)}**" if rmse is not None else "n/a")))
@@ -821,27 +838,32 @@ class _Pair:
         if g is not None:
             ok = bool(getattr(T, "well_determined", True))
             rows.append(("degeneracy g_H", f"{float(g):.4g} ({'well determined' if ok else '**ILL-DETERMINED**'})"))
-        if self.all_inliers is not None:
-            k = int(self.all_inliers.sum())
+        if all_inliers is not None:
+            k = int(all_inliers.sum())
             rob = self.robust or {}
             rows.append(("inliers", f"{k} of {self.n}" + (f" ({rob['kernel']}, threshold {_fmt(rob['threshold'])})"
                                                           if rob.get("kernel") else "")))
-        rows.append(("shift", ("none" if not self.shift.any() else
-                               f"{_vec(self.shift)}: the viewer's coordinates + shift = true coordinates")))
-        rows += [
+        tail = [
             ("rotation", f"{math.degrees(float(angle)):.9g}° about {_vec(axis)}"),
             ("quaternion w x y z", _vec(T.quaternion)),
             ("translation", _vec(self.t)),
             ("scale", "%.12g" % self.s),
         ]
-        rows.append(("colour scale", f"0 … {_fmt(self.vmax)} ({self.range_rule})"))
-        rows.append(("up axis", f"+{self.up}" if not self.up.startswith("-") else self.up))
+        tail.append(("colour scale", f"0 … {_fmt(self.vmax)} ({self.range_rule})"))
+        tail.append(("up axis", f"+{self.up}" if not self.up.startswith("-") else self.up))
         logged = f"{self.k} of {self.n} per layer" + (" (evenly subsampled)" if self.subsampled else "")
         if self.faces_dropped:
             logged += "; meshes shown as points"
-        rows.append(("points logged", logged))
-        rows.append(("correspondences drawn", f"{len(self.line_idx)} of {self.n}"))
-        text = "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+        tail.append(("points logged", logged))
+        tail.append(("correspondences drawn", f"{len(self.line_idx)} of {self.n}"))
+        return rows, tail
+
+    def markdown(self) -> str:
+        head, tail = self._md
+        rows = ([("pair", str(self.title))] if self.title else []) + head
+        rows.append(("shift", ("none" if not self.shift.any() else
+                               f"{_vec(self.shift)}: the viewer's coordinates + shift = true coordinates")))
+        text = "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows + tail)
         if self.summary:
             text += "\n\n" + str(self.summary)
         return text
@@ -936,6 +958,20 @@ def log_alignment(rec, source, target, transform, *, source_faces=None, target_f
 BATCH_MAX_POINTS = 50_000
 _METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (44, 160, 44)),
             ("inlier_fraction", (214, 39, 40)))
+
+
+def prepare_batch_pair(source, target, transform, *, max_points=BATCH_MAX_POINTS, max_lines=100, up="z",
+                       **kw):
+    """A pair prepared for :meth:`BatchRecording.log_prepared` (in any process; rerun is not needed).
+
+    ``max_points`` and ``max_lines`` must be the recording's; the other arguments are those of
+    :meth:`BatchRecording.log_pair`. The result holds the subsampled points (float64, before the
+    batch's shift), their colours, the residual histogram and the metrics: a few arrays of at most
+    ``max_points`` rows, cheap to pickle.
+    """
+    pair = _Pair(source, target, transform, max_lines=max_lines, max_points=max_points, up=up, place=False, **kw)
+    pair.max_points, pair.max_lines = int(max_points), int(max_lines)
+    return pair
 
 
 class BatchRecording(_ClosedOnExit):
@@ -1033,10 +1069,31 @@ class BatchRecording(_ClosedOnExit):
 
         The other arguments are as for :func:`log_alignment`. Returns the same dict.
         """
-        pair = _Pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
-                     residuals=residuals, inliers=inliers, max_lines=self.max_lines, max_points=self.max_points,
-                     up=self.up if up is None else up, previous_shift=self._shift, summary=summary,
-                     title=f"{pair_id} (step {int(step)})")
+        pair = self.prepare(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                            residuals=residuals, inliers=inliers, up=up, summary=summary)
+        return self.log_prepared(step, pair_id, pair)
+
+    def prepare(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
+                inliers=None, up=None, summary=None):
+        """The part of :meth:`log_pair` that does not depend on the other pairs (an opaque, picklable object).
+
+        A worker process can prepare a pair where its arrays are loaded, and the process owning the
+        recording log it with :meth:`log_prepared`; see :func:`prepare_batch_pair` (no recording needed).
+        """
+        return prepare_batch_pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                                  residuals=residuals, inliers=inliers, up=self.up if up is None else up,
+                                  summary=summary, max_points=self.max_points, max_lines=self.max_lines)
+
+    def log_prepared(self, step, pair_id, pair) -> dict:
+        """Log a pair of :meth:`prepare` (or :func:`prepare_batch_pair` with this recording's ``max_points``
+        and ``max_lines``) at ``pair = step``; the same as :meth:`log_pair`. Returns the same dict."""
+        if not isinstance(pair, _Pair) or hasattr(pair, "shift"):
+            raise InputError("expected a pair prepared by BatchRecording.prepare, not yet logged")
+        if (pair.max_points, pair.max_lines) != (self.max_points, self.max_lines):
+            raise InputError(f"expected a pair prepared with max_points={self.max_points}, max_lines={self.max_lines}"
+                             f", got {pair.max_points}, {pair.max_lines}")
+        pair.title = f"{pair_id} (step {int(step)})"
+        pair.place(previous_shift=self._shift)
         self._shift = pair.shift
         if self._scene is None or self._scene[0] != pair.up or not np.array_equal(self._scene[1], pair.shift):
             self._flush()  # the scene transform changes from this step on
@@ -1046,12 +1103,8 @@ class BatchRecording(_ClosedOnExit):
                            rr.Transform3D(translation=pair.shift))
             self._scene = (pair.up, pair.shift)
         entries = pair.fields()
-        m = pair.mags[np.isfinite(pair.mags)]
-        rmse = getattr(transform, "rmse", None)
-        rmse = float(np.sqrt(np.mean(m * m))) if rmse is None and m.size else rmse
-        metrics = {"rmse": rmse, "max": float(m.max()) if m.size else None,
-                   "degeneracy": getattr(transform, "degeneracy", None),
-                   "inlier_fraction": None if pair.all_inliers is None else float(pair.all_inliers.mean())}
+        metrics = {"rmse": pair.rmse, "max": pair.max, "degeneracy": pair.degeneracy,
+                   "inlier_fraction": pair.inlier_fraction}
         entries += [(f"metrics/{k}", "Scalars", {"scalars": [float(v)]}) for k, v in metrics.items() if v is not None]
         self._add(step, entries)
         if pair.bounds is not None:
