@@ -29,6 +29,8 @@ class AlignReport:
     transform: Transform
     written: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    #: ``(source, target, P, Q, info)``: the loaded scans and the paired points (see :func:`pair_points`)
+    loaded: tuple | None = field(default=None, repr=False)
 
 
 def check_outputs(inputs: dict, outputs: dict) -> None:
@@ -192,7 +194,7 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     data["weights"] = None if weights is None else str(weights)
     data["rotorreg_version"] = __version__
 
-    report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
+    report = AlignReport(data=data, result=res, transform=T, warnings=warnings, loaded=(src, tgt, P, Q, info))
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
                   rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
     return report

@@ -597,12 +597,14 @@ class _Pair:
 
     With ``place=False`` the pair is only *prepared*: everything that does not depend on the shift (the
     subsampled points, colours, residual histogram, metrics, summary rows), small enough to pickle;
-    :meth:`place` then decides the shift (a batch worker prepares, the batch's parent places).
+    :meth:`place` then decides the shift (a batch worker prepares, the batch's parent places). ``compact``
+    keeps the points as float32 already when the pair's own shift is zero (half the bytes); such a pair
+    can then only be placed at shift zero (:meth:`fits`).
     """
 
     def __init__(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
                  inliers=None, max_lines=2000, max_points=DEFAULT_MAX_POINTS, up="z", shift=None,
-                 previous_shift=None, residual_range=None, summary=None, title=None, place=True):
+                 previous_shift=None, residual_range=None, summary=None, title=None, place=True, compact=False):
         src = np.asarray(source, dtype=np.float64)
         tgt = np.asarray(target, dtype=np.float64)
         if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
@@ -649,6 +651,10 @@ class _Pair:
         with np.errstate(invalid="ignore", over="ignore"):
             A = np.einsum("ij,kj->ik", S, s * R) + t
         self._S64, self._Q64, self._A64 = S, Q, A
+        self._f32 = None
+        if compact and not place and not _shift_for(bounds_st).any():
+            self._f32 = self._shifted(np.zeros(3))
+            self._S64 = self._Q64 = self._A64 = None
         self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, _cloud_bounds(A)
 
         # residual scale
@@ -692,19 +698,26 @@ class _Pair:
     def place(self, shift=None, previous_shift=None) -> "_Pair":
         """Decide the shift (``shift``, else :func:`global_shift` of the pair kept at ``previous_shift``) and
         make the logged arrays, float32 in the shifted frame. Once; returns ``self``."""
-        if shift is not None:
-            self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
-        else:
-            self.shift = _shift_for(self._st, previous_shift)
-        sh = self.shift
-        self.S, self.Q, self.A = (np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
-                                  for X in (self._S64, self._Q64, self._A64))
+        sh = np.asarray(shift, dtype=np.float64).reshape(3) if shift is not None else \
+            _shift_for(self._st, previous_shift)
+        if self._f32 is not None and sh.any():
+            raise InputError("expected shift zero for a compact prepared pair (see _Pair.fits)")
+        self.shift = sh
+        self.S, self.Q, self.A = self._f32 if self._f32 is not None else self._shifted(sh)
         moved = (lambda b: None if b is None else (b[0] - sh, b[1] - sh))
         self.bounds, self._abounds, self._sb, self._tb = map(moved, (self._st, self._ab64, self._sb64, self._tb64))
         self.c_src = self._c - sh
         self.c_al = self._c_al64 - sh
-        del self._S64, self._Q64, self._A64
+        del self._S64, self._Q64, self._A64, self._f32
         return self
+
+    def _shifted(self, sh) -> tuple:
+        return tuple(np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
+                     for X in (self._S64, self._Q64, self._A64))
+
+    def fits(self, previous_shift=None) -> bool:
+        """True when :meth:`place` can place the pair after a pair with ``previous_shift``."""
+        return self._f32 is None or not _shift_for(self._st, previous_shift).any()
 
     # --- logging ---------------------------------------------------------------------------
     def fields(self) -> list:
@@ -961,15 +974,17 @@ _METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (4
 
 
 def prepare_batch_pair(source, target, transform, *, max_points=BATCH_MAX_POINTS, max_lines=100, up="z",
-                       **kw):
+                       compact=False, **kw):
     """A pair prepared for :meth:`BatchRecording.log_prepared` (in any process; rerun is not needed).
 
     ``max_points`` and ``max_lines`` must be the recording's; the other arguments are those of
     :meth:`BatchRecording.log_pair`. The result holds the subsampled points (float64, before the
     batch's shift), their colours, the residual histogram and the metrics: a few arrays of at most
-    ``max_points`` rows, cheap to pickle.
+    ``max_points`` rows, cheap to pickle. ``compact``: the points as float32 when the pair needs no shift
+    of its own; the recording then logs it only if the batch's shift is zero there (:meth:`BatchRecording.fits`).
     """
-    pair = _Pair(source, target, transform, max_lines=max_lines, max_points=max_points, up=up, place=False, **kw)
+    pair = _Pair(source, target, transform, max_lines=max_lines, max_points=max_points, up=up, place=False,
+                 compact=compact, **kw)
     pair.max_points, pair.max_lines = int(max_points), int(max_lines)
     return pair
 
@@ -1083,6 +1098,10 @@ class BatchRecording(_ClosedOnExit):
         return prepare_batch_pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
                                   residuals=residuals, inliers=inliers, up=self.up if up is None else up,
                                   summary=summary, max_points=self.max_points, max_lines=self.max_lines)
+
+    def fits(self, pair) -> bool:
+        """True when :meth:`log_prepared` can log ``pair`` next (False: a compact pair where the shift is not zero)."""
+        return pair.fits(self._shift)
 
     def log_prepared(self, step, pair_id, pair) -> dict:
         """Log a pair of :meth:`prepare` (or :func:`prepare_batch_pair` with this recording's ``max_points``

@@ -99,8 +99,9 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
         ``progress(done, total, failed)``, called in this process at the start and after each record.
     rerun : str or os.PathLike, optional
         Also write one Rerun recording of the batch: a ``pair`` timeline with one step per manifest
-        pair and the per-pair metrics plotted over it (:func:`rotorreg.batch.recording.record_batch`),
-        made after the pairs ran, from the results file.
+        pair and the per-pair metrics plotted over it (:class:`rotorreg.batch.recording.BatchRecorder`),
+        written while the pairs run from the drawings the workers prepare (the pairs kept by ``resume``
+        are read again here).
     rerun_up, rerun_max_points
         The recording's up axis (default by file format) and points per layer and pair.
 
@@ -142,25 +143,33 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
         notes.append(f"{len(failed_before)} of the failures are error records kept from an earlier run "
                      f"(--resume skips them; run without --resume to retry)")
 
-    # the dask engine connects on entering: an unreachable scheduler fails before the results are touched
-    with runner if todo else nullcontext():
-        writer = ResultsWriter(results, truncate=not resume)
-        tally = Tally(writer, len(todo), progress)
-        try:
-            if todo:
-                runner.run(todo, options, tally)
-                notes += runner.notes
-        except KeyboardInterrupt as exc:
-            writer.close()
-            raise BatchInterrupted(tally.done, len(todo), results) from exc
-        finally:
-            writer.close()
+    recorder = None
     if rerun is not None:
-        from .recording import record_batch
+        from .recording import BatchRecorder, _records
 
-        logged = record_batch(pairs, results, os.fspath(rerun), options=options, up=rerun_up,
-                              max_points=rerun_max_points)
-        notes.append(f"recording of {logged} pairs in {os.fspath(rerun)}")
+        recorder = BatchRecorder(pairs, os.fspath(rerun), options=options, up=rerun_up, max_points=rerun_max_points,
+                                 earlier=_records(results) if skipped else None)
+    # the dask engine connects on entering: an unreachable scheduler fails before the results are touched
+    try:
+        with runner if todo else nullcontext():
+            writer = ResultsWriter(results, truncate=not resume)
+            tally = Tally(writer, len(todo), progress, recorder)
+            try:
+                if todo:
+                    runner.run(todo, options, tally)
+                    notes += runner.notes
+            except KeyboardInterrupt as exc:
+                writer.close()
+                raise BatchInterrupted(tally.done, len(todo), results) from exc
+            finally:
+                writer.close()
+        if recorder is not None:
+            logged = recorder.finish()
+            notes.append(f"recording of {logged} pairs in {os.fspath(rerun)}")
+    except BaseException:
+        if recorder is not None:
+            recorder.discard()
+        raise
     return BatchSummary(ok=tally.ok, failed=tally.failed + len(failed_before),
                         skipped=len(skipped) - len(failed_before), seconds=time.perf_counter() - t0,
                         results=results, failed_before=len(failed_before),

@@ -53,10 +53,10 @@ def _distributed():
     return distributed
 
 
-def _run_chunk(chunk, options):
+def _run_chunk(chunk, options, drawing=None):
     """The Dask task: :func:`~rotorreg.batch.task.align_chunk` with one BLAS thread per worker process."""
     one_blas_thread()
-    return align_chunk(chunk, options)
+    return align_chunk(chunk, options, drawing)
 
 
 def _worker_check():
@@ -165,7 +165,8 @@ class DaskEngine:
             window = max(2, _PER_THREAD * threads)
             while (nxt := chunks.next(len(inflight), window)) is not None:
                 count += 1
-                fut = client.submit(_run_chunk, nxt[0], options, key=f"rotorreg-batch-{token}-{count}", pure=False)
+                fut = client.submit(_run_chunk, nxt[0], options, tally.drawing, key=f"rotorreg-batch-{token}-{count}",
+                                    pure=False)
                 inflight[fut] = nxt
 
         def collect(fut):
@@ -187,8 +188,8 @@ class DaskEngine:
                 return
             finally:
                 fut.release()
-            for pair_id, status, line in out:
-                tally.record(pair_id, status, line)
+            for item in out:
+                tally.record(*item)
             chunks.measured(seconds, len(out))
 
         idle_since = None         # since when the cluster has had no worker, while tasks wait
@@ -214,8 +215,8 @@ class DaskEngine:
                 for fut in list(inflight):
                     seconds, out = fut.result()
                     del inflight[fut]
-                    for pair_id, status, line in out:
-                        tally.record(pair_id, status, line)
+                    for item in out:
+                        tally.record(*item)
             except Exception:  # noqa: BLE001 - lost, cancelled: resuming redoes it
                 pass
             raise

@@ -71,8 +71,7 @@ class LocalEngine:
         jobs = min(self.jobs, len(todo))
         if jobs <= 1:
             for pair in todo:
-                status, line = align_pair(pair, options)
-                tally.record(pair["id"], status, line)
+                tally.record(pair["id"], *align_pair(pair, options, tally.drawing))
         else:
             _run_pool(todo, options, jobs, tally, self.method)
 
@@ -194,6 +193,8 @@ def _run_pool(todo, options, jobs, tally, method):
     window = 2 * jobs
     ctx = _mp_context(method)
     while chunks:
+        if ctx.get_start_method() == "fork" and _start_method() != "fork":
+            ctx = _mp_context()     # a new pool after a dead worker: this process may have loaded numpy since
         with _single_threaded_blas():
             executor = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                                            initargs=(os.getpid(),))
@@ -204,7 +205,7 @@ def _run_pool(todo, options, jobs, tally, method):
             while True:
                 while not broken and (nxt := chunks.next(len(inflight), window)) is not None:
                     with _single_threaded_blas():     # workers start lazily, on submit
-                        fut = executor.submit(align_chunk, nxt[0], options)
+                        fut = executor.submit(align_chunk, nxt[0], options, tally.drawing)
                     inflight[fut] = nxt
                 if not inflight:
                     break
@@ -224,8 +225,8 @@ def _run_pool(todo, options, jobs, tally, method):
                         for pair in chunk:
                             tally.record_error(pair, f"internal error: {type(exc).__name__}: {one_line(exc)}")
                         continue
-                    for pair_id, status, line in out:
-                        tally.record(pair_id, status, line)
+                    for item in out:
+                        tally.record(*item)
                     chunks.measured(seconds, len(out))
                 if broken and not inflight:
                     break
@@ -239,8 +240,8 @@ def _run_pool(todo, options, jobs, tally, method):
                         _, out = fut.result()
                     except Exception:  # noqa: BLE001 - cancelled, or lost with a dead worker: --resume redoes it
                         continue
-                    for pair_id, status, line in out:
-                        tally.record(pair_id, status, line)
+                    for item in out:
+                        tally.record(*item)
             except KeyboardInterrupt:
                 _kill_workers(executor)
             raise

@@ -84,10 +84,14 @@ class Tally:
         Pairs this run has to record.
     progress : callable or None
         ``progress(done, total, failed)`` after each new record (and once at the start).
+    recorder : BatchRecorder or None
+        Given each new record and its prepared drawing (:meth:`rotorreg.batch.recording.BatchRecorder.add`);
+        its ``drawing`` is what the engines ask the workers to prepare (None: nothing).
     """
 
-    def __init__(self, writer, total, progress=None):
-        self.writer, self.total, self.progress = writer, total, progress
+    def __init__(self, writer, total, progress=None, recorder=None):
+        self.writer, self.total, self.progress, self.recorder = writer, total, progress, recorder
+        self.drawing = None if recorder is None else recorder.drawing
         self.ok = self.failed = 0
         self.failed_ids = []
         self.seen = set()
@@ -98,12 +102,17 @@ class Tally:
     def done(self) -> int:
         return self.ok + self.failed
 
-    def record(self, pair_id, status, line: bytes) -> bool:
-        """Write one pair's line unless that id was already written; True when written."""
+    def record(self, pair_id, status, line: bytes, payload=None) -> bool:
+        """Write one pair's line unless that id was already written; True when written.
+
+        ``payload`` (the pair's prepared drawing, or None) goes to the recorder only, never to the results.
+        """
         if pair_id in self.seen:
             return False
         self.writer.write(line)
         self.seen.add(pair_id)
+        if self.recorder is not None:
+            self.recorder.add(pair_id, status, line, payload)
         if status == "ok":
             self.ok += 1
         else:

@@ -23,8 +23,8 @@ THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BL
                "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
-def align_pair(pair, options):
-    """Align one manifest pair.
+def align_pair(pair, options, drawing=None):
+    """Align one manifest pair (and prepare its drawing for the batch recording).
 
     Parameters
     ----------
@@ -32,6 +32,8 @@ def align_pair(pair, options):
         A pair of :func:`~rotorreg.batch.manifest.read_manifest`.
     options : dict
         Keyword arguments of :func:`rotorreg.pipeline.align_files` shared by all pairs.
+    drawing : dict, optional
+        With a batch recording: :attr:`rotorreg.batch.recording.BatchRecorder.drawing`.
 
     Returns
     -------
@@ -39,6 +41,10 @@ def align_pair(pair, options):
         ``"ok"`` or ``"error"``.
     line : bytes
         The complete JSON line of the record, newline included. Never raises an ``Exception``.
+    payload : object or None
+        With ``drawing`` and an ok pair: its prepared drawing
+        (:func:`rotorreg.batch.recording.prepare_drawing`); None otherwise, or when it failed unexpectedly
+        (the parent then reads the pair's files again).
     """
     from ..errors import RotorregError
 
@@ -61,13 +67,22 @@ def align_pair(pair, options):
         rec = error_record(pair, one_line(exc), code if code in (1, 2, 3) else 1)
     except Exception as exc:  # noqa: BLE001 - one bad pair never stops the others
         rec = error_record(pair, f"internal error: {type(exc).__name__}: {one_line(exc)}", 1)
-    return rec["status"], (json.dumps(rec, allow_nan=False) + "\n").encode("utf-8")
+    line = (json.dumps(rec, allow_nan=False) + "\n").encode("utf-8")
+    payload = None
+    if drawing is not None and rec["status"] == "ok":
+        try:
+            from .recording import prepare_drawing
+
+            payload = prepare_drawing(rec, report.loaded, options, drawing)
+        except Exception:  # noqa: BLE001 - the parent draws it from the files, and reports what fails there
+            payload = None
+    return rec["status"], line, payload
 
 
-def align_chunk(chunk, options):
-    """Worker task: ``(seconds, [(id, status, line), ...])`` for a list of pairs."""
+def align_chunk(chunk, options, drawing=None):
+    """Worker task: ``(seconds, [(id, status, line, payload), ...])`` for a list of pairs (see :func:`align_pair`)."""
     t0 = time.perf_counter()
-    out = [(pair["id"],) + align_pair(pair, options) for pair in chunk]
+    out = [(pair["id"],) + align_pair(pair, options, drawing) for pair in chunk]
     return time.perf_counter() - t0, out
 
 
