@@ -999,8 +999,11 @@ class BatchRecording(_ClosedOnExit):
     could not be aligned. :meth:`close` writes the layout (the views of :func:`log_alignment` plus
     the metric plots; the camera frames every pair) and moves the file onto ``path``.
 
-    Pairs are buffered and written as columns (``send_columns``) every ~``flush_bytes`` of data
-    and at :meth:`close`: a pair costs a fraction of a millisecond, not a dozen log calls. Steps
+    Pairs are buffered and written as columns (``send_columns``) every ``flush_rows`` pairs, so that
+    :meth:`close` has little left to write: a pair costs a fraction of a millisecond, not a dozen log
+    calls. Within a *segment* (the steps between changes of the scene transform, or ~``flush_bytes`` of
+    data) every field any pair of the segment has is written for each of its steps (empty where a pair
+    lacks it), so the recording does not depend on ``flush_rows``. Steps
     should increase. A pair keeps the previous pair's shift while its coordinates stay within 10×
     its extent of it (see :func:`global_shift`). ``up`` is the default up axis; a pair may give its own.
     """
@@ -1008,14 +1011,16 @@ class BatchRecording(_ClosedOnExit):
     enabled = True
 
     def __init__(self, path, *, up="z", max_points=BATCH_MAX_POINTS, max_lines=100, timeline="pair",
-                 flush_bytes=64 << 20):
+                 flush_bytes=64 << 20, flush_rows=128):
         self.up = check_up(up)
         if int(max_points) < 1:
             raise InputError(f"expected `max_points` >= 1, got {max_points}")
         if int(max_lines) < 0:
             raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
         self.max_points, self.max_lines, self.timeline = int(max_points), int(max_lines), str(timeline)
-        self._flush_bytes = int(flush_bytes)
+        self._flush_bytes, self._flush_rows = int(flush_bytes), max(1, int(flush_rows))
+        self._segment: list = []    # the steps of the current segment already written
+        self._sent: dict = {}       # (path, archetype) -> the field names written in the current segment
         self._rec = Recording(path)
         self.path = self._rec.path
         self._rr = self._rec._rr
@@ -1053,16 +1058,34 @@ class BatchRecording(_ClosedOnExit):
         self.pairs += 1
         if self._bytes > self._flush_bytes:
             self._flush()
+        elif len(self._steps) >= self._flush_rows:
+            self._flush(end=False)
 
-    def _flush(self) -> None:
-        """Write the buffered rows: one ``send_columns`` per entity and archetype (empty where a row lacks it)."""
-        if not self._steps:
-            return
+    def _flush(self, end=True) -> None:
+        """Write the buffered rows: one ``send_columns`` per entity and archetype (empty where a row lacks it).
+
+        ``end``: the segment ends here. Otherwise the steps written stay in the segment: a field that
+        first appears later in it is written empty at those steps then (as if all were written at once).
+        """
+        if self._steps:
+            self._send_rows()
+        if end:
+            self._segment, self._sent = [], {}
+
+    def _send_rows(self) -> None:
         rr = self._rr
         steps = self._steps
         index = [rr.TimeColumn(self.timeline, sequence=steps)]
+        segment = [rr.TimeColumn(self.timeline, sequence=self._segment)] if self._segment else None
         for (path, arch), names in self._known.items():
             buf = self._buf.get((path, arch), {})
+            sent = self._sent.setdefault((path, arch), set())
+            if segment is not None and names - sent:      # new in this segment: empty at its earlier steps
+                empty = np.zeros(len(self._segment), dtype=np.int64)
+                cols = [c for name in sorted(names - sent)
+                        for c in getattr(rr, arch).columns(**{name: []}).partition(empty)]
+                rr.send_columns(path, indexes=segment, columns=cols, recording=self._rec._stream, strict=True)
+            sent.update(names)
             columns = []
             for name in sorted(names):
                 rows = buf.get(name, [])
@@ -1076,6 +1099,7 @@ class BatchRecording(_ClosedOnExit):
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
                 columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
             rr.send_columns(path, indexes=index, columns=columns, recording=self._rec._stream, strict=True)
+        self._segment += steps
         self._buf, self._steps, self._bytes = {}, [], 0
 
     def log_pair(self, step, pair_id, source, target, transform, *, source_faces=None, target_faces=None,
