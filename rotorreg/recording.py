@@ -716,7 +716,9 @@ class _Pair:
                      for X in (self._S64, self._Q64, self._A64))
 
     def fits(self, previous_shift=None) -> bool:
-        """True when :meth:`place` can place the pair after a pair with ``previous_shift``."""
+        """True when :meth:`place` can place the pair (not placed yet) after a pair with ``previous_shift``."""
+        if hasattr(self, "shift"):
+            return False
         return self._f32 is None or not _shift_for(self._st, previous_shift).any()
 
     # --- logging ---------------------------------------------------------------------------

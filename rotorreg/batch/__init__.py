@@ -6,7 +6,8 @@ processes, :mod:`rotorreg.batch.local`) and ``"dask"`` (the workers of a Dask di
 (:mod:`rotorreg.batch.manifest`), is the only writer of the results (:mod:`rotorreg.batch.results`),
 writes each id once, and gives the same records (they carry no timing); the workers run
 :mod:`rotorreg.batch.task`. Nothing in this package imports numpy or dask when imported, and
-the local engine's parent never loads numpy (its workers do).
+the local engine's parent never loads numpy (its workers do), except to write the ``rerun``
+recording (in a thread started once the workers run).
 
 Results
     One JSON object per line: the ``rotorreg align --json`` object plus ``id``, ``status: "ok"`` and

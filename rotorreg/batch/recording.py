@@ -179,8 +179,11 @@ class BatchRecorder:
             return
         self._ready[step] = (status, line, payload)     # the line is parsed only when needed
         self.start()
-        if self._rec is not None:
-            self._drain(final=False)
+        if self._rec is not None and self._error is None:
+            try:
+                self._drain(final=False)
+            except Exception as exc:  # noqa: BLE001 - the recording's failure never stops the batch: see finish()
+                self._error = exc
 
     def _drain(self, final):
         rec, n = self._rec, len(self.pairs)
@@ -209,6 +212,7 @@ class BatchRecorder:
         self.start()
         self._thread.join()
         if self._error is not None:
+            self.discard()
             raise self._error
         try:
             self._drain(final=True)
