@@ -356,9 +356,10 @@ def run_benchmarks(quick=False, only="all", echo=print):
     if only in ("cli", "all"):
         bench_cli(echo, quick)
     if only in ("batch-files", "all"):
-        from bench_batch import bench_batch_files
+        from bench_batch import bench_batch_files, bench_batch_recording
 
         bench_batch_files(echo, quick)
+        bench_batch_recording(echo, quick)
 
 
 TABLES = ("register", "batch", "robust", "cli", "batch-files", "all")

@@ -184,6 +184,54 @@ def bench_batch_files(echo, quick=False):
     return {"loop_per_pair": per_loop, "j1": t1, "j2": t2, "dask": td, "pairs": count}
 
 
+def bench_batch_recording(echo, quick=False):
+    """Print the time ``rotorreg batch --rerun`` adds to a batch of small pairs, with each engine.
+
+    Target (issue 8): on 1,000 pairs of 1,000-point binary PLY files, recording the batch (``--rerun
+    b.rrd``) adds at most 20% to the time of the same batch without it, with ``-j 2`` and with
+    ``--scheduler`` (a local Dask cluster of 2 single-threaded workers, started before the clock).
+    Wall times of the real executable, best of three, interleaved (one with ``quick``).
+    """
+    exe = str(Path(sys.executable).with_name("rotorreg"))
+    count = 200 if quick else 1000
+    repeat = 1 if quick else 3
+    n = 1_000
+    with tempfile.TemporaryDirectory(prefix="rotorreg-bench-batch-rerun-") as tmp:
+        tmp = Path(tmp)
+        manifest = make_pairs(tmp, count, n=n, seed=1)
+        no_dask = _dask_available()
+        engines = {"-j 2": ["-j", "2"]}
+        times, checks = {}, {}
+        with (_DaskCluster(workers=2) if no_dask is None else _Nothing()) as cluster:
+            if no_dask is None:
+                engines["--scheduler"] = ["--scheduler", cluster.address]
+            for _ in range(repeat):
+                for label, args in engines.items():
+                    for rec in (False, True):
+                        results = tmp / f"results-{len(times)}.jsonl"
+                        extra = ["--rerun", str(tmp / "b.rrd")] if rec else []
+                        t, proc = _wall([exe, "batch", str(manifest), "-o", str(results), *args, *extra])
+                        key = (label, rec)
+                        times[key] = min(times.get(key, t), t)
+                        checks[key] = (proc.returncode, _count(results), proc.stderr.strip())
+                        results.unlink()
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    echo(f"rotorreg batch --rerun: {count} pairs of {n}-point binary float64 PLY files ({os.cpu_count()} cores, load "
+         f"average {load} at the end; wall times, best of {repeat}, interleaved)")
+    for label in engines:
+        plain, rec = times[(label, False)], times[(label, True)]
+        echo(f"  {label:<12} without {plain:.2f} s, with --rerun {rec:.2f} s   recording adds "
+             f"{(rec / plain - 1) * 100:.0f}% (target <= 20%)")
+    if no_dask is not None:
+        echo(f"  --scheduler  not measured: {no_dask}")
+    for key, (rc, (ok, failed), err) in checks.items():
+        if rc != 0 or ok != count:
+            echo(f"    warning: {key[0]}{' --rerun' if key[1] else ''} exited {rc} with {ok} ok, {failed} failed: "
+                 f"{err[:200]}")
+    echo("")
+    return {f"{label}{' --rerun' if rec else ''}": t for (label, rec), t in times.items()}
+
+
 class _Nothing:
     def __enter__(self):
         return self
@@ -193,4 +241,7 @@ class _Nothing:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    bench_batch_files(print, quick="--quick" in sys.argv)
+    if "--rerun" in sys.argv:
+        bench_batch_recording(print, quick="--quick" in sys.argv)
+    else:
+        bench_batch_files(print, quick="--quick" in sys.argv)

@@ -234,22 +234,8 @@ def record_batch(pairs, results, rrd, *, options=None, up=None, max_points=None)
     """Write the batch recording ``rrd`` of ``pairs`` (the manifest, in order) from ``results``.
 
     Every ok pair's files are read again (see :class:`BatchRecorder` for the recording made while a batch
-    runs, which need not).
-
-    Parameters
-    ----------
-    pairs : list of dict
-        The pairs of :func:`~rotorreg.batch.manifest.read_manifest`, in manifest order.
-    results : str
-        The results file the batch wrote.
-    rrd : str
-        The ``.rrd`` file to write (atomically, through :class:`rotorreg.files.OutputGroup`).
-    options : dict, optional
-        The batch's align options (``invert``, ``drop_invalid`` matter here).
-    up : str, optional
-        The up axis; default by the first pair's file formats (see :func:`rotorreg.recording.default_up`).
-    max_points : int, optional
-        Points logged per layer and pair (default :data:`rotorreg.recording.BATCH_MAX_POINTS`).
+    runs, which need not). ``pairs``, ``rrd``, ``options``, ``up`` and ``max_points`` are those of
+    :class:`BatchRecorder`; ``results`` is the results file the batch wrote.
 
     Returns
     -------
