@@ -300,8 +300,9 @@ def _centroid(P: np.ndarray) -> np.ndarray:
 
 def _needs_shift(bounds, shift) -> bool:
     lo, hi = bounds
-    extent = float(np.linalg.norm(hi - lo)) or 1.0
-    return float(np.max(np.abs(np.r_[lo - shift, hi - shift]))) > 10.0 * extent
+    d = hi - lo
+    extent = math.sqrt(float(d @ d)) or 1.0           # np.linalg.norm's own sum, without its overhead
+    return max(float(np.abs(lo - shift).max()), float(np.abs(hi - shift).max())) > 10.0 * extent
 
 
 def global_shift(*clouds, previous=None) -> np.ndarray:
