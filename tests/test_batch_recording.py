@@ -135,3 +135,24 @@ def test_a_compact_prepared_pair_is_logged_only_where_the_shift_is_zero(tmp_path
     steps = read_temporal(tmp_path / "c.rrd")["scene/source"]["Points3D:positions"]
     assert sorted(steps) == [0, 1, 2] and len(steps[2]) == 20
 
+
+
+def test_pairs_coming_out_of_order_are_logged_in_manifest_order(tmp_path, monkeypatch):
+    """Records arrive in any order (a pair rerun alone after a worker died comes last); beyond MAX_HELD
+    waiting drawings, a pair's drawing is dropped and its files read again: the same recording."""
+    import rotorreg.batch.recording as batch_recording
+    from rotorreg.batch.task import align_pair
+
+    monkeypatch.setattr(batch_recording, "MAX_HELD", 2)
+    manifest = _mixed_manifest(tmp_path, np.random.default_rng(27))
+    pairs = read_manifest(manifest)
+    recorder = batch_recording.BatchRecorder(pairs, str(tmp_path / "live.rrd"), max_points=30)
+    out = [(pair["id"],) + align_pair(pair, {}, recorder.drawing) for pair in pairs]
+    assert sum(not isinstance(p, (str, type(None))) for _, _, _, p in out) == 13    # prepared in the "workers"
+    (tmp_path / "r.jsonl").write_bytes(b"".join(line for _, _, line, _ in out))
+    for item in reversed(out):
+        recorder.add(*item)
+        assert recorder._held <= 2
+    assert recorder.finish() == 14
+    record_batch(pairs, tmp_path / "r.jsonl", tmp_path / "files.rrd", max_points=30)
+    assert read_temporal(tmp_path / "live.rrd") == read_temporal(tmp_path / "files.rrd")

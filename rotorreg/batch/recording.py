@@ -19,7 +19,11 @@ import json
 import threading
 from pathlib import Path
 
-__all__ = ["record_batch", "BatchRecorder", "prepare_drawing"]
+__all__ = ["record_batch", "BatchRecorder", "prepare_drawing", "MAX_HELD"]
+
+#: Prepared drawings held while an earlier pair has no record yet (e.g. one rerun alone after a worker
+#: died); beyond this, a pair's drawing is dropped and its files are read again when its turn comes.
+MAX_HELD = 512
 
 
 def _records(results) -> dict:
@@ -151,6 +155,7 @@ class BatchRecorder:
             if pair_id in self._step:
                 self._ready[self._step[pair_id]] = (record.get("status"), record, None)
         self._next = 0
+        self._held = 0              # prepared drawings in _ready
         self.logged = 0
         self._rec = self._error = self._thread = None
         self._first = first if first is not None else (pairs[0] if pairs else None)
@@ -177,6 +182,11 @@ class BatchRecorder:
         step = self._step.get(str(pair_id))
         if step is None:
             return
+        if payload is not None and not isinstance(payload, str):
+            if self._held >= MAX_HELD:
+                payload = None
+            else:
+                self._held += 1
         self._ready[step] = (status, line, payload)     # the line is parsed only when needed
         self.start()
         if self._rec is not None and self._error is None:
@@ -196,6 +206,8 @@ class BatchRecorder:
             if item is None:                 # no record: the pair did not run
                 continue
             status, record, payload = item
+            if payload is not None and not isinstance(payload, str):
+                self._held -= 1
             if status == "ok" and (payload is None or (not isinstance(payload, str) and not rec.fits(payload))):
                 # no drawing, or a compact one where the batch's shift is not zero: read the files
                 payload = _prepare_from_files(pair, _parsed(record), self.options, self.drawing)
