@@ -57,6 +57,7 @@ __all__ = [
     "default_up",
     "check_up",
     "global_shift",
+    "prepare_batch_pair",
     "UP_AXES",
     "FORMAT_UP",
     "DEFAULT_MAX_POINTS",
@@ -299,8 +300,9 @@ def _centroid(P: np.ndarray) -> np.ndarray:
 
 def _needs_shift(bounds, shift) -> bool:
     lo, hi = bounds
-    extent = float(np.linalg.norm(hi - lo)) or 1.0
-    return float(np.max(np.abs(np.r_[lo - shift, hi - shift]))) > 10.0 * extent
+    d = hi - lo
+    extent = math.sqrt(float(d @ d)) or 1.0           # np.linalg.norm's own sum, without its overhead
+    return max(float(np.abs(lo - shift).max()), float(np.abs(hi - shift).max())) > 10.0 * extent
 
 
 def global_shift(*clouds, previous=None) -> np.ndarray:
@@ -592,11 +594,18 @@ def _diagonal(bounds) -> float:
 
 
 class _Pair:
-    """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame)."""
+    """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame).
+
+    With ``place=False`` the pair is only *prepared*: everything that does not depend on the shift (the
+    subsampled points, colours, residual histogram, metrics, summary rows), small enough to pickle;
+    :meth:`place` then decides the shift (a batch worker prepares, the batch's parent places). ``compact``
+    keeps the points as float32 already when the pair's own shift is zero (half the bytes); such a pair
+    can then only be placed at shift zero (:meth:`fits`).
+    """
 
     def __init__(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
                  inliers=None, max_lines=2000, max_points=DEFAULT_MAX_POINTS, up="z", shift=None,
-                 previous_shift=None, residual_range=None, summary=None, title=None):
+                 previous_shift=None, residual_range=None, summary=None, title=None, place=True, compact=False):
         src = np.asarray(source, dtype=np.float64)
         tgt = np.asarray(target, dtype=np.float64)
         if src.ndim != 2 or src.shape[1] != 3 or src.shape != tgt.shape:
@@ -637,20 +646,17 @@ class _Pair:
             self.faces.append(None if faces is None or self.subsampled else _faces(faces, len(pts)))
         self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
 
-        # the shift, and everything in the shifted frame
+        # the bounds and the aligned points (unshifted: the shift is decided by :meth:`place`)
         sb, tb = _cloud_bounds(S), _cloud_bounds(Q)
         bounds_st = _merge(sb, tb)
-        if shift is not None:
-            self.shift = np.asarray(shift, dtype=np.float64).reshape(3)
-        else:
-            self.shift = _shift_for(bounds_st, previous_shift)
         with np.errstate(invalid="ignore", over="ignore"):
             A = np.einsum("ij,kj->ik", S, s * R) + t
-        sh = self.shift
-        self.S, self.Q, self.A = (np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
-                                  for X in (S, Q, A))
-        self.bounds = None if bounds_st is None else (bounds_st[0] - sh, bounds_st[1] - sh)
-        self._abounds = None if (ab := _cloud_bounds(A)) is None else (ab[0] - sh, ab[1] - sh)
+        self._S64, self._Q64, self._A64 = S, Q, A
+        self._f32 = None
+        if compact and not place and not _shift_for(bounds_st).any():
+            self._f32 = self._shifted(np.zeros(3))
+            self._S64 = self._Q64 = self._A64 = None
+        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, _cloud_bounds(A)
 
         # residual scale
         size = _diagonal(tb) or _diagonal(bounds_st)
@@ -665,23 +671,56 @@ class _Pair:
             raise InputError(f"expected `residual_range` > 0, got {residual_range}")
         self.colors = residual_colors(m, vmax=self.vmax)
         self.inliers = None if inliers is None else pick(inliers)
-        self.mags, self.all_inliers = mags, inliers
 
         # correspondences: drawn from the source in its own pose to the target
         li = _even_subsample(self.k, int(max_lines))
         self.line_idx = li
         # axes of the source frame at its centroid, and mapped by T
-        c = _centroid(S)
+        c = self._c = _centroid(S)
         self.axis_length = 0.2 * (_diagonal(sb) or 1.0)
-        self._sb, self._tb = (None if b is None else (b[0] - sh, b[1] - sh) for b in (sb, tb))
-        self.c_src = c - sh
         self.offset = _centroid(Q) - c   # source → target, in *before*
         with np.errstate(invalid="ignore", over="ignore"):
-            self.c_al = s * (R @ c) + t - sh
+            self._c_al64 = s * (R @ c) + t
         self.R, self.t, self.s = R, t, s
-        self.transform = transform
         self.size = size
         self.summary, self.title = summary, title
+        # what the residuals give (the full arrays are not kept: a prepared pair is sent between processes)
+        fin = mags[np.isfinite(mags)]
+        rmse = getattr(transform, "rmse", None)
+        self.rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
+        self.max = float(fin.max()) if fin.size else None
+        self.degeneracy = getattr(transform, "degeneracy", None)
+        self.inlier_fraction = None if inliers is None else float(inliers.mean())
+        self._scale_fields = self._scale(mags, inliers)
+        self._md = self._markdown_rows(transform, fin, inliers)
+        if place:
+            self.place(shift, previous_shift)
+
+    def place(self, shift=None, previous_shift=None) -> "_Pair":
+        """Decide the shift (``shift``, else :func:`global_shift` of the pair kept at ``previous_shift``) and
+        make the logged arrays, float32 in the shifted frame. Once; returns ``self``."""
+        sh = np.asarray(shift, dtype=np.float64).reshape(3) if shift is not None else \
+            _shift_for(self._st, previous_shift)
+        if self._f32 is not None and sh.any():
+            raise InputError("expected shift zero for a compact prepared pair (see _Pair.fits)")
+        self.shift = sh
+        self.S, self.Q, self.A = self._f32 if self._f32 is not None else self._shifted(sh)
+        moved = (lambda b: None if b is None else (b[0] - sh, b[1] - sh))
+        self.bounds, self._abounds, self._sb, self._tb = map(moved, (self._st, self._ab64, self._sb64, self._tb64))
+        self.c_src = self._c - sh
+        self.c_al = self._c_al64 - sh
+        del self._S64, self._Q64, self._A64, self._f32
+        return self
+
+    def _shifted(self, sh) -> tuple:
+        return tuple(np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
+                     for X in (self._S64, self._Q64, self._A64))
+
+    def fits(self, previous_shift=None) -> bool:
+        """True when :meth:`place` can place the pair (not placed yet) after a pair with ``previous_shift``."""
+        if hasattr(self, "shift"):
+            return False
+        return self._f32 is None or not _shift_for(self._st, previous_shift).any()
 
     # --- logging ---------------------------------------------------------------------------
     def fields(self) -> list:
@@ -724,7 +763,7 @@ class _Pair:
         out.append(("scene/axes/aligned", "Arrows3D", {"origins": np.tile(self.c_al, (3, 1)), "vectors": M.T,
                                                        "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
         out += self._labels()
-        out += self._scale()
+        out += self._scale_fields
         out.append(("summary", "TextDocument", {"text": [self.markdown()], "media_type": ["text/markdown"]}))
         return out
 
@@ -756,15 +795,15 @@ class _Pair:
                 ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
                                                     "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self):
+    def _scale(self, mags, all_inliers):
         """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
         nb, vmax = _HIST_BINS, self.vmax
         width, height = 3.0, 1.0
         bw = width / (nb + 1)
-        m = self.mags
+        m = mags
         fin = np.isfinite(m)
-        if self.all_inliers is not None:
-            over, m = int((~self.all_inliers).sum()), m[self.all_inliers & fin]
+        if all_inliers is not None:
+            over, m = int((~all_inliers).sum()), m[all_inliers & fin]
             over_color, over_label = OUTLIER_COLOR, "outliers"
         else:
             over, m = int((m[fin] > vmax).sum()), m[fin]
@@ -796,22 +835,16 @@ class _Pair:
                 ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
                                                   "radii": [0.01], "show_labels": [True]})]
 
-    def markdown(self) -> str:
-        T = self.transform
+    def _markdown_rows(self, T, fin, all_inliers) -> tuple:
+        """The summary rows before and after the shift's (which :meth:`markdown` adds), as ``(head, tail)``."""
         axis, angle = T.axis_angle
-        rows = []
-        if self.title:
-            rows.append(("pair", str(self.title)))
-        rows += [
+        rows = [
             ("source", f"blue {_rgb(SOURCE_COLOR)}, in its own pose (*before*)"),
             ("target", f"orange {_rgb(TARGET_COLOR)}; dimmed under the aligned points in *after*"),
             ("aligned", f"T(source), coloured by residual: teal 0 → yellow ≥ {_fmt(self.vmax)}"
              + ("; outliers magenta" if self.inliers is not None else "")),
         ]
-        m = self.mags
-        fin = m[np.isfinite(m)]
-        rmse = getattr(T, "rmse", None)
-        rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
+        rmse = self.rmse
         before = getattr(T, "rmse_before", None)
         rows.append(("rmse", (f"before {_fmt(before)} → " if before is not None else "")
                      + (f"after **{_fmt(rmse)}**" if rmse is not None else "n/a")))
@@ -821,27 +854,32 @@ class _Pair:
         if g is not None:
             ok = bool(getattr(T, "well_determined", True))
             rows.append(("degeneracy g_H", f"{float(g):.4g} ({'well determined' if ok else '**ILL-DETERMINED**'})"))
-        if self.all_inliers is not None:
-            k = int(self.all_inliers.sum())
+        if all_inliers is not None:
+            k = int(all_inliers.sum())
             rob = self.robust or {}
             rows.append(("inliers", f"{k} of {self.n}" + (f" ({rob['kernel']}, threshold {_fmt(rob['threshold'])})"
                                                           if rob.get("kernel") else "")))
-        rows.append(("shift", ("none" if not self.shift.any() else
-                               f"{_vec(self.shift)}: the viewer's coordinates + shift = true coordinates")))
-        rows += [
+        tail = [
             ("rotation", f"{math.degrees(float(angle)):.9g}° about {_vec(axis)}"),
             ("quaternion w x y z", _vec(T.quaternion)),
             ("translation", _vec(self.t)),
             ("scale", "%.12g" % self.s),
         ]
-        rows.append(("colour scale", f"0 … {_fmt(self.vmax)} ({self.range_rule})"))
-        rows.append(("up axis", f"+{self.up}" if not self.up.startswith("-") else self.up))
+        tail.append(("colour scale", f"0 … {_fmt(self.vmax)} ({self.range_rule})"))
+        tail.append(("up axis", f"+{self.up}" if not self.up.startswith("-") else self.up))
         logged = f"{self.k} of {self.n} per layer" + (" (evenly subsampled)" if self.subsampled else "")
         if self.faces_dropped:
             logged += "; meshes shown as points"
-        rows.append(("points logged", logged))
-        rows.append(("correspondences drawn", f"{len(self.line_idx)} of {self.n}"))
-        text = "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+        tail.append(("points logged", logged))
+        tail.append(("correspondences drawn", f"{len(self.line_idx)} of {self.n}"))
+        return rows, tail
+
+    def markdown(self) -> str:
+        head, tail = self._md
+        rows = ([("pair", str(self.title))] if self.title else []) + head
+        rows.append(("shift", ("none" if not self.shift.any() else
+                               f"{_vec(self.shift)}: the viewer's coordinates + shift = true coordinates")))
+        text = "| | |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows + tail)
         if self.summary:
             text += "\n\n" + str(self.summary)
         return text
@@ -938,6 +976,22 @@ _METRICS = (("rmse", (31, 119, 180)), ("max", (255, 127, 14)), ("degeneracy", (4
             ("inlier_fraction", (214, 39, 40)))
 
 
+def prepare_batch_pair(source, target, transform, *, max_points=BATCH_MAX_POINTS, max_lines=100, up="z",
+                       compact=False, **kw):
+    """A pair prepared for :meth:`BatchRecording.log_prepared` (in any process; rerun is not needed).
+
+    ``max_points`` and ``max_lines`` must be the recording's; the other arguments are those of
+    :meth:`BatchRecording.log_pair`. The result holds the subsampled points (float64, before the
+    batch's shift), their colours, the residual histogram and the metrics: a few arrays of at most
+    ``max_points`` rows, cheap to pickle. ``compact``: the points as float32 when the pair needs no shift
+    of its own; the recording then logs it only if the batch's shift is zero there (:meth:`BatchRecording.fits`).
+    """
+    pair = _Pair(source, target, transform, max_lines=max_lines, max_points=max_points, up=up, place=False,
+                 compact=compact, **kw)
+    pair.max_points, pair.max_lines = int(max_points), int(max_lines)
+    return pair
+
+
 class BatchRecording(_ClosedOnExit):
     """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
 
@@ -948,8 +1002,11 @@ class BatchRecording(_ClosedOnExit):
     could not be aligned. :meth:`close` writes the layout (the views of :func:`log_alignment` plus
     the metric plots; the camera frames every pair) and moves the file onto ``path``.
 
-    Pairs are buffered and written as columns (``send_columns``) every ~``flush_bytes`` of data
-    and at :meth:`close`: a pair costs a fraction of a millisecond, not a dozen log calls. Steps
+    Pairs are buffered and written as columns (``send_columns``) every ``flush_rows`` pairs, so that
+    :meth:`close` has little left to write: a pair costs a fraction of a millisecond, not a dozen log
+    calls. Within a *segment* (the steps between changes of the scene transform, or ~``flush_bytes`` of
+    data) every field any pair of the segment has is written for each of its steps (empty where a pair
+    lacks it), so the recording does not depend on ``flush_rows``. Steps
     should increase. A pair keeps the previous pair's shift while its coordinates stay within 10×
     its extent of it (see :func:`global_shift`). ``up`` is the default up axis; a pair may give its own.
     """
@@ -957,14 +1014,16 @@ class BatchRecording(_ClosedOnExit):
     enabled = True
 
     def __init__(self, path, *, up="z", max_points=BATCH_MAX_POINTS, max_lines=100, timeline="pair",
-                 flush_bytes=64 << 20):
+                 flush_bytes=64 << 20, flush_rows=128):
         self.up = check_up(up)
         if int(max_points) < 1:
             raise InputError(f"expected `max_points` >= 1, got {max_points}")
         if int(max_lines) < 0:
             raise InputError(f"expected `max_lines` >= 0, got {max_lines}")
         self.max_points, self.max_lines, self.timeline = int(max_points), int(max_lines), str(timeline)
-        self._flush_bytes = int(flush_bytes)
+        self._flush_bytes, self._flush_rows = int(flush_bytes), max(1, int(flush_rows))
+        self._segment: list = []    # the steps of the current segment already written
+        self._sent: dict = {}       # (path, archetype) -> the field names written in the current segment
         self._rec = Recording(path)
         self.path = self._rec.path
         self._rr = self._rec._rr
@@ -1002,16 +1061,34 @@ class BatchRecording(_ClosedOnExit):
         self.pairs += 1
         if self._bytes > self._flush_bytes:
             self._flush()
+        elif len(self._steps) >= self._flush_rows:
+            self._flush(end=False)
 
-    def _flush(self) -> None:
-        """Write the buffered rows: one ``send_columns`` per entity and archetype (empty where a row lacks it)."""
-        if not self._steps:
-            return
+    def _flush(self, end=True) -> None:
+        """Write the buffered rows: one ``send_columns`` per entity and archetype (empty where a row lacks it).
+
+        ``end``: the segment ends here. Otherwise the steps written stay in the segment: a field that
+        first appears later in it is written empty at those steps then (as if all were written at once).
+        """
+        if self._steps:
+            self._send_rows()
+        if end:
+            self._segment, self._sent = [], {}
+
+    def _send_rows(self) -> None:
         rr = self._rr
         steps = self._steps
         index = [rr.TimeColumn(self.timeline, sequence=steps)]
+        segment = [rr.TimeColumn(self.timeline, sequence=self._segment)] if self._segment else None
         for (path, arch), names in self._known.items():
             buf = self._buf.get((path, arch), {})
+            sent = self._sent.setdefault((path, arch), set())
+            if segment is not None and names - sent:      # new in this segment: empty at its earlier steps
+                empty = np.zeros(len(self._segment), dtype=np.int64)
+                cols = [c for name in sorted(names - sent)
+                        for c in getattr(rr, arch).columns(**{name: []}).partition(empty)]
+                rr.send_columns(path, indexes=segment, columns=cols, recording=self._rec._stream, strict=True)
+            sent.update(names)
             columns = []
             for name in sorted(names):
                 rows = buf.get(name, [])
@@ -1025,6 +1102,7 @@ class BatchRecording(_ClosedOnExit):
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
                 columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
             rr.send_columns(path, indexes=index, columns=columns, recording=self._rec._stream, strict=True)
+        self._segment += steps
         self._buf, self._steps, self._bytes = {}, [], 0
 
     def log_pair(self, step, pair_id, source, target, transform, *, source_faces=None, target_faces=None,
@@ -1033,10 +1111,35 @@ class BatchRecording(_ClosedOnExit):
 
         The other arguments are as for :func:`log_alignment`. Returns the same dict.
         """
-        pair = _Pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
-                     residuals=residuals, inliers=inliers, max_lines=self.max_lines, max_points=self.max_points,
-                     up=self.up if up is None else up, previous_shift=self._shift, summary=summary,
-                     title=f"{pair_id} (step {int(step)})")
+        pair = self.prepare(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                            residuals=residuals, inliers=inliers, up=up, summary=summary)
+        return self.log_prepared(step, pair_id, pair)
+
+    def prepare(self, source, target, transform, *, source_faces=None, target_faces=None, residuals=None,
+                inliers=None, up=None, summary=None):
+        """The part of :meth:`log_pair` that does not depend on the other pairs (an opaque, picklable object).
+
+        A worker process can prepare a pair where its arrays are loaded, and the process owning the
+        recording log it with :meth:`log_prepared`; see :func:`prepare_batch_pair` (no recording needed).
+        """
+        return prepare_batch_pair(source, target, transform, source_faces=source_faces, target_faces=target_faces,
+                                  residuals=residuals, inliers=inliers, up=self.up if up is None else up,
+                                  summary=summary, max_points=self.max_points, max_lines=self.max_lines)
+
+    def fits(self, pair) -> bool:
+        """True when :meth:`log_prepared` can log ``pair`` next (False: a compact pair where the shift is not zero)."""
+        return pair.fits(self._shift)
+
+    def log_prepared(self, step, pair_id, pair) -> dict:
+        """Log a pair of :meth:`prepare` (or :func:`prepare_batch_pair` with this recording's ``max_points``
+        and ``max_lines``) at ``pair = step``; the same as :meth:`log_pair`. Returns the same dict."""
+        if not isinstance(pair, _Pair) or hasattr(pair, "shift"):
+            raise InputError("expected a pair prepared by BatchRecording.prepare, not yet logged")
+        if (pair.max_points, pair.max_lines) != (self.max_points, self.max_lines):
+            raise InputError(f"expected a pair prepared with max_points={self.max_points}, max_lines={self.max_lines}"
+                             f", got {pair.max_points}, {pair.max_lines}")
+        pair.title = f"{pair_id} (step {int(step)})"
+        pair.place(previous_shift=self._shift)
         self._shift = pair.shift
         if self._scene is None or self._scene[0] != pair.up or not np.array_equal(self._scene[1], pair.shift):
             self._flush()  # the scene transform changes from this step on
@@ -1046,12 +1149,8 @@ class BatchRecording(_ClosedOnExit):
                            rr.Transform3D(translation=pair.shift))
             self._scene = (pair.up, pair.shift)
         entries = pair.fields()
-        m = pair.mags[np.isfinite(pair.mags)]
-        rmse = getattr(transform, "rmse", None)
-        rmse = float(np.sqrt(np.mean(m * m))) if rmse is None and m.size else rmse
-        metrics = {"rmse": rmse, "max": float(m.max()) if m.size else None,
-                   "degeneracy": getattr(transform, "degeneracy", None),
-                   "inlier_fraction": None if pair.all_inliers is None else float(pair.all_inliers.mean())}
+        metrics = {"rmse": pair.rmse, "max": pair.max, "degeneracy": pair.degeneracy,
+                   "inlier_fraction": pair.inlier_fraction}
         entries += [(f"metrics/{k}", "Scalars", {"scalars": [float(v)]}) for k, v in metrics.items() if v is not None]
         self._add(step, entries)
         if pair.bounds is not None:
