@@ -14,8 +14,9 @@ from typing import Union
 import numpy as np
 
 from . import __version__, io
+from .crs import check_crs
 from .errors import DegenerateError, FileError, InputError, NonFiniteError, UsageError
-from .files import STDOUT, OutputGroup, check_output, same_file
+from .files import STDOUT, OutputGroup, atomic_output, check_output, same_file
 from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
 from .transform import Transform
 
@@ -126,6 +127,29 @@ def nonfinite_error(src, tgt, P, Q, info) -> InputError:
     return InputError("NaN or Inf among the paired points")
 
 
+def add_crs(data: dict, source_crs, target_crs) -> None:
+    """Record each file's CRS in the JSON, and the units the transform is in (the target's CRS units)."""
+    data["source"]["crs"] = source_crs
+    data["target"]["crs"] = target_crs
+    data["units"] = None if target_crs is None else target_crs.get("units")
+
+
+def write_moved(geom: io.Geometry, tmp, transform, shown) -> None:
+    """Write ``geom`` moved by ``transform`` into ``tmp`` (a staged file for the output ``shown``): the
+    source file itself, moved, where its format has a writer for that (LAS/LAZ, E57), else its points
+    (and faces) saved in the output's format."""
+    mover = io.moved_writer(geom.format, shown)
+    if mover is None:
+        io.save(tmp, transform.apply(geom.points), geom.faces)
+        return
+    try:
+        mover(geom.path, tmp, transform)
+    except FileError as exc:        # name the user's output, never the temporary file
+        if exc.path == str(tmp):
+            raise FileError(shown, exc.message) from exc
+        raise
+
+
 def _write_matrix(path, matrix) -> None:
     with open(path, "w", encoding="ascii") as fh:
         for row in np.asarray(matrix):
@@ -141,11 +165,18 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
                 weights: PathLike | None = None, scale: bool = False, method: str = "rotor", invert: bool = False,
                 drop_invalid: bool = False, allow_degenerate: bool = False, robust: str | None = None,
                 inlier_threshold: float | None = None, rerun_up: str | None = None,
-                rerun_max_points: int | None = None) -> AlignReport:
+                rerun_max_points: int | None = None, ignore_crs: bool = False, stream: bool | None = None,
+                scan: int | None = None, e57_frame: str = "world") -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
     on any error no output is created and existing files are untouched.
+
+    Files that declare a coordinate reference system (LAS/LAZ, E57) must declare the same one unless
+    ``ignore_crs``; the JSON records each file's CRS and the target's units. ``stream`` (``None``:
+    automatic for files of :data:`rotorreg.stream.AUTO_STREAM_POINTS` points or more) aligns in
+    passes over chunks, never holding both files (:func:`rotorreg.stream.align_streamed`). ``scan`` and
+    ``e57_frame`` pick an E57 file's scan and whether its pose is applied (:mod:`rotorreg.io.e57`).
     """
     inputs = {"SOURCE": source, "TARGET": target, "--correspondences": correspondences, "--weights": weights}
     outputs = {"--output": output, "--matrix-out": matrix_out, "--aligned": aligned, "--rerun": rerun,
@@ -155,9 +186,19 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         raise UsageError("--inliers-out needs --robust (huber, cauchy or tls)")
     if inlier_threshold is not None and robust is None:
         raise UsageError("--inlier-threshold needs --robust (huber, cauchy or tls)")
+    if scan is not None and not any(Path(p).suffix.lower() == ".e57" for p in (source, target)):
+        raise UsageError(f"--scan {scan}: applies to E57 files, and neither SOURCE nor TARGET is one")
 
-    src = io.load(source)
-    tgt = io.load(target)
+    scan_options = {"scan": scan, "e57_frame": e57_frame}
+    if use_stream(source, target, stream, robust):
+        return _align_streamed(source, target, output=output, matrix_out=matrix_out, aligned=aligned, rerun=rerun,
+                               correspondences=correspondences, weights=weights, scale=scale, method=method,
+                               invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
+                               rerun_up=rerun_up, rerun_max_points=rerun_max_points, ignore_crs=ignore_crs)
+    src = io.load(source, **scan_options)
+    tgt = io.load(target, **scan_options)
+    crs = (io.read_crs(src), io.read_crs(tgt))
+    crs_warnings = check_crs(str(source), crs[0], str(target), crs[1], ignore=ignore_crs)
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,
                                 drop_invalid=drop_invalid)
     try:
@@ -166,35 +207,119 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     except NonFiniteError as exc:           # checked inside register at no extra pass; name the file here
         raise nonfinite_error(src, tgt, P, Q, info) from exc
     except DegenerateError as exc:
-        raise DegenerateError(f"{source} -> {target}: {exc.reason}; use --allow-degenerate to get one optimal "
-                              "rotation", degeneracy=exc.degeneracy) from exc
+        raise _degenerate(source, target, exc) from exc
 
-    warnings = []
-    if info["dropped"]:
-        warnings.append(f"dropped {info['dropped']} pair(s) with NaN or Inf coordinates")
-    if res.degeneracy < DEGENERATE_BELOW:
-        warnings.append(f"the rotation is not determined by the data (g_H = {res.degeneracy:.3g}); "
-                        "one optimal rotation was returned (--allow-degenerate)")
-    elif res.degeneracy < ILL_CONDITIONED_BELOW:
-        warnings.append(f"the rotation is ill-determined (g_H = {res.degeneracy:.3g} < {ILL_CONDITIONED_BELOW:g}): "
-                        "nearly collinear or symmetric points; expect an error of about 2e-16/g_H rad or more")
-
+    warnings = crs_warnings + _fit_warnings(info["dropped"], res.degeneracy)
     T = res.inverse() if invert else res
-    data = res.to_dict()
+    data = _report_data(res.to_dict(), T, invert, info["dropped"], (source, src.format, len(src.points)),
+                        (target, tgt.format, len(tgt.points)), crs, correspondences, weights)
+    report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
+    write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
+                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
+    return report
+
+
+def _degenerate(source, target, exc: DegenerateError) -> DegenerateError:
+    return DegenerateError(f"{source} -> {target}: {exc.reason}; use --allow-degenerate to get one optimal "
+                           "rotation", degeneracy=exc.degeneracy)
+
+
+def _fit_warnings(dropped: int, degeneracy: float) -> list:
+    warnings = []
+    if dropped:
+        warnings.append(f"dropped {dropped} pair(s) with NaN or Inf coordinates")
+    if degeneracy < DEGENERATE_BELOW:
+        warnings.append(f"the rotation is not determined by the data (g_H = {degeneracy:.3g}); "
+                        "one optimal rotation was returned (--allow-degenerate)")
+    elif degeneracy < ILL_CONDITIONED_BELOW:
+        warnings.append(f"the rotation is ill-determined (g_H = {degeneracy:.3g} < {ILL_CONDITIONED_BELOW:g}): "
+                        "nearly collinear or symmetric points; expect an error of about 2e-16/g_H rad or more")
+    return warnings
+
+
+def _report_data(data, T, invert, dropped, source, target, crs, correspondences, weights) -> dict:
+    """The JSON of an alignment: the fit's fields, the direction, the files (``(path, format, points)``)."""
     if invert:
         data.update(T.to_dict())     # matrix, rotation, translation, scale of T_source_target
     data["direction"] = "T_source_target (maps target into source)" if invert else \
         "T_target_source (maps source into target)"
-    data["metrics"]["dropped"] = info["dropped"]
-    data["source"] = {"path": str(source), "points": int(len(src.points)), "format": src.format}
-    data["target"] = {"path": str(target), "points": int(len(tgt.points)), "format": tgt.format}
+    data["metrics"]["dropped"] = dropped
+    for key, (path, fmt, n) in (("source", source), ("target", target)):
+        data[key] = {"path": str(path), "points": int(n), "format": fmt}
+    add_crs(data, *crs)
     data["correspondences"] = None if correspondences is None else str(correspondences)
     data["weights"] = None if weights is None else str(weights)
     data["rotorreg_version"] = __version__
+    return data
 
-    report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
+
+def use_stream(source, target, stream: bool | None, robust) -> bool:
+    """Whether :func:`align_files` streams: as asked (``--stream`` needs two streamable files and no
+    ``--robust``), or by default when both can be and one has :data:`rotorreg.stream.AUTO_STREAM_POINTS`
+    points or more."""
+    if stream is False:
+        return False
+    from . import stream as streaming
+
+    if stream is None:
+        if robust is not None or not (streaming.streamable(source) and streaming.streamable(target)):
+            return False
+        counts = [streaming.point_count(p) for p in (source, target)]
+        return None not in counts and max(counts) >= streaming.AUTO_STREAM_POINTS
+    if robust is not None:
+        raise UsageError("--stream cannot be combined with --robust: reweighting needs every pair in memory")
+    for opt, path in (("SOURCE", source), ("TARGET", target)):
+        if not streaming.streamable(path):
+            raise UsageError(f"--stream: {opt} {path} cannot be read in chunks; streamable formats: "
+                             ".las .laz .npy")
+    return True
+
+
+class _FileRef:
+    """A file of the streamed path: its ``path`` and ``format``; ``points`` load on first use (only for an
+    ``--aligned`` output in another format family than the source's)."""
+
+    faces = None
+    is_mesh = False
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.format = Path(self.path).suffix.lower().lstrip(".")
+        self._points = None
+
+    @property
+    def points(self):
+        if self._points is None:
+            self._points = io.load(self.path).points
+        return self._points
+
+
+def _align_streamed(source, target, *, output, matrix_out, aligned, rerun, correspondences, weights, scale,
+                    method, invert, drop_invalid, allow_degenerate, rerun_up, rerun_max_points,
+                    ignore_crs) -> AlignReport:
+    """:func:`align_files` in passes over chunks (:func:`rotorreg.stream.fit_streamed`)."""
+    from .recording import DEFAULT_MAX_POINTS
+    from .stream import fit_streamed, point_count
+
+    src, tgt = _FileRef(source), _FileRef(target)
+    crs = (io.read_crs(src), io.read_crs(tgt))
+    warnings = check_crs(str(source), crs[0], str(target), crs[1], ignore=ignore_crs)
+    try:
+        fit = fit_streamed(source, target, correspondences=correspondences, weights=weights, scale=scale,
+                           method=method, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
+                           sample_points=rerun_max_points or DEFAULT_MAX_POINTS)
+    except DegenerateError as exc:
+        raise _degenerate(source, target, exc) from exc
+    warnings += _fit_warnings(fit.dropped, fit.degeneracy)
+    T = fit.transform.inverse() if invert else fit.transform
+    counts = {key: point_count(path) for key, path in (("source", source), ("target", target))}
+    data = _report_data(fit.data, T, invert, fit.dropped, (source, src.format, counts["source"]),
+                        (target, tgt.format, counts["target"]), crs, correspondences, weights)
+    report = AlignReport(data=data, result=fit.transform, transform=T, warnings=warnings)
+    P, Q = fit.sample
+    info = {"identity": False, "source_index": None, "target_index": None, "dropped": fit.dropped}
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
-                  rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
+                  rerun=rerun, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
     return report
 
 
@@ -209,7 +334,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if matrix_out is not None:
             _write_matrix(group.stage(matrix_out), report.transform.matrix)
         if aligned is not None:
-            io.save(group.stage(aligned), res.apply(src.points), src.faces)
+            write_moved(src, group.stage(aligned), res, aligned)
         if inliers_out is not None:
             with open(group.stage(inliers_out), "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
@@ -247,7 +372,8 @@ def apply_file(transform: PathLike, input_path: PathLike, output: PathLike, *, i
     if invert:
         T = T.inverse()
     geom = io.load(input_path)
-    io.save(output, T.apply(geom.points), geom.faces)
+    with atomic_output(output) as tmp:
+        write_moved(geom, tmp, T, output)
     kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
     inverse = "the inverse of " if invert else ""
     return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {inverse}{transform}"

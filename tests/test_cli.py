@@ -114,7 +114,7 @@ def test_align_bunny_all_outputs(tmp_path):
     assert set(d["rotation"]) >= {"matrix", "quaternion_wxyz", "axis", "angle_deg"}
     assert set(d["metrics"]) >= {"n", "rmse_before", "rmse", "max", "median"}
     assert set(d["diagnostics"]) >= {"degeneracy", "well_determined"}
-    assert d["source"] == {"path": str(src_path), "points": 8171, "format": "ply"}
+    assert d["source"] == {"path": str(src_path), "points": 8171, "format": "ply", "crs": None}
     M = np.array(d["matrix"])
     assert rotation_error(M[:3, :3]) < 1e-12
     assert np.allclose(M[:3, 3], T_TRUE, atol=1e-12)

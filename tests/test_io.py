@@ -256,7 +256,7 @@ def ref_glb(path: Path):
 def test_import_is_cheap():
     code = (
         "import sys, rotorreg.io\n"
-        "heavy = [m for m in ('trimesh', 'plyfile', 'pypcd4', 'open3d', 'pydantic') if m in sys.modules]\n"
+        "heavy = [m for m in ('trimesh', 'plyfile', 'pypcd4', 'open3d', 'pydantic', 'laspy', 'pye57') if m in sys.modules]\n"
         "print(','.join(heavy))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -266,7 +266,7 @@ def test_import_is_cheap():
 def test_supported_suffixes():
     assert set(rio.SUPPORTED_SUFFIXES) == {
         ".ply", ".obj", ".off", ".stl", ".glb", ".gltf", ".pcd", ".xyz", ".xyzn", ".xyzrgb",
-        ".pts", ".txt", ".csv", ".npy",
+        ".pts", ".txt", ".csv", ".npy", ".las", ".laz",
     }  # fmt: skip
     assert all(s == s.lower() and s.startswith(".") for s in rio.SUPPORTED_SUFFIXES)
     assert set(rio.SAVE_SUFFIXES) <= set(rio.SUPPORTED_SUFFIXES)

@@ -111,8 +111,17 @@ def estimation_options(fn):
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
+@click.option("--ignore-crs", is_flag=True,
+              help="Align files that declare different coordinate reference systems (LAS/LAZ, E57) anyway.")
+@click.option("--stream/--no-stream", default=None,
+              help="Read the files in chunks, never both in memory (LAS/LAZ, binary PLY, NPY) "
+                   "[default: automatic from 5,000,000 points].")
+@click.option("--scan", type=click.IntRange(min=0),
+              help="E57: the scan to read (0-based) [default: the only one].")
+@click.option("--e57-frame", type=click.Choice(["world", "scan"]), default="world", show_default=True,
+              help="E57: points with the scan's pose applied (world) or in the scan's own frame.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
-          correspondences, weights, inliers_out, **estimation):
+          correspondences, weights, inliers_out, ignore_crs, stream, scan, e57_frame, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -135,6 +144,10 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, reru
         **estimation,
         rerun_up=rerun_up,
         rerun_max_points=rerun_max_points,
+        ignore_crs=ignore_crs,
+        stream=stream,
+        scan=scan,
+        e57_frame=e57_frame,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)

@@ -76,7 +76,7 @@ from ..errors import FileError, InputError, RotorregError
 from ..files import atomic_output
 from ..files import check_readable as _check_readable
 from ..files import one_line as _one_line
-from . import mesh, obj, pcd, ply, text
+from . import las, mesh, obj, pcd, ply, text
 from ._common import _check_faces, _check_points
 from .pairs import load_correspondences, load_weights
 
@@ -88,6 +88,8 @@ __all__ = [
     "save",
     "load_correspondences",
     "load_weights",
+    "moved_writer",
+    "read_crs",
 ]
 
 
@@ -160,20 +162,31 @@ def _merge(modules, table: str) -> dict:
 
 
 # two module orders: they keep SUPPORTED_SUFFIXES and SAVE_SUFFIXES in their former order (error messages list them)
-_LOADERS = _merge((ply, obj, mesh, pcd, text), "LOADERS")
-_SAVERS = _merge((ply, text, obj, mesh, pcd), "SAVERS")
+_LOADERS = _merge((ply, obj, mesh, pcd, text, las), "LOADERS")
+_SAVERS = _merge((ply, text, obj, mesh, pcd, las), "SAVERS")
+#: Source format → the function writing that file moved, keeping everything else of it (the output
+#: must be of the same family: LAS or LAZ for a LAS/LAZ source).
+_MOVERS = {"las": (las.write_moved, (".las", ".laz")), "laz": (las.write_moved, (".las", ".laz"))}
+#: Source format → the function reading the CRS a file declares (``None`` when it declares none).
+_CRS_READERS = {"las": las.read_crs, "laz": las.read_crs}
+
+#: Loaders that take the ``scan`` and ``frame`` keywords (files holding several scans).
+_SCAN_LOADERS = ()
 
 #: Suffixes :func:`load` reads (lower case, with the dot); matching ignores case.
 SUPPORTED_SUFFIXES: tuple[str, ...] = tuple(_LOADERS)
 
 
-def load(path) -> Geometry:
+def load(path, *, scan: int | None = None, e57_frame: str = "world") -> Geometry:
     """Load the points (and triangles, for a mesh) of a file, in file order.
 
     Parameters
     ----------
     path : str or os.PathLike
         A file whose suffix is one of :data:`SUPPORTED_SUFFIXES` (case ignored).
+    scan, e57_frame : optional
+        For an E57 file: the scan to read (default: the only one) and ``"world"`` (its pose applied)
+        or ``"scan"`` (its own frame); see :mod:`rotorreg.io.e57`. Other formats ignore them.
 
     Returns
     -------
@@ -206,7 +219,7 @@ def load(path) -> Geometry:
     p = _check_readable(p)
     fmt = suffix[1:]
     try:
-        points, faces = loader(p)
+        points, faces = loader(p, scan=scan, frame=e57_frame) if loader in _SCAN_LOADERS else loader(p)
     except RotorregError:
         raise
     except Exception as exc:  # a library's own error: wrap it, never let it leak
@@ -271,3 +284,20 @@ def save(path, points, faces=None, *, binary: bool = True) -> None:
             raise
         except Exception as exc:
             raise FileError(target, f"cannot write {suffix}: {_one_line(exc)}") from exc
+
+
+def moved_writer(source_format: str, out_path):
+    """The function ``f(source_path, out_path, transform) -> dict`` that writes a source file of
+    ``source_format`` moved and otherwise unchanged into ``out_path``'s format, or ``None`` when that
+    format pair has none (then the points are saved with :func:`save`)."""
+    entry = _MOVERS.get(source_format)
+    if entry is None or Path(os.fspath(out_path)).suffix.lower() not in entry[1]:
+        return None
+    return entry[0]
+
+
+def read_crs(geometry: Geometry) -> dict | None:
+    """The coordinate reference system a loaded file declares (see :func:`rotorreg.io.las.crs_info`), or
+    ``None`` for a format without CRS records or a file that declares none."""
+    reader = _CRS_READERS.get(geometry.format)
+    return None if reader is None else reader(Path(geometry.path))

@@ -1,0 +1,477 @@
+"""LAS 1.0–1.4 and LAZ through laspy (LAZ with its lazrs backend, else laszip).
+
+Coordinates are what the file defines: the stored 32-bit integers ``X, Y, Z`` times the header's
+scales plus its offsets, in float64 (``X·scale + offset``, as laspy computes them), in file order.
+Every reader here goes through :class:`LasChunks`, which reads the point records in chunks and checks
+what laspy lets pass: a point count that disagrees with the header (an uncompressed file whose size
+does not match, a LAZ stream that ends early), an undecodable chunk, an unknown point format.
+
+:func:`write_moved` writes the source file moved by a transform: every point record is copied byte
+for byte except ``X, Y, Z`` (re-quantised at the file's own scale); the header (version, point
+format, scales, GUID, dates, system identifier...) is kept except its bounds, point counts and the
+offsets when they must change; every VLR and EVLR (hence the CRS records) is kept; LAZ stays LAZ.
+It streams, so a file larger than memory can be moved.
+
+The CRS of a file (:func:`crs_info`) comes from its OGC WKT record (``LASF_Projection`` 2112) and its
+GeoTIFF keys (``LASF_Projection`` 34735), parsed here without pyproj: the EPSG code (the WKT's
+top-level ``AUTHORITY`` or the GeoTIFF ``ProjectedCSTypeGeoKey``/``GeographicTypeGeoKey``), the
+linear unit and the WKT text.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileError
+from ..files import one_line as _one_line
+from ._common import _require
+
+__all__ = ["LasChunks", "load_las", "save_las", "write_moved", "crs_info", "LOADERS", "SAVERS", "CHUNKED"]
+
+#: Points per chunk when streaming (about 30–60 MB of records and coordinates).
+CHUNK_POINTS = 1 << 20
+_INT32 = (-(2**31), 2**31 - 1)
+
+
+def _laspy():
+    laspy = _require("laspy", "laspy", "reading LAS/LAZ (rotorreg[survey])")
+    import logging
+
+    # laspy logs a short read as an error on stderr; it is turned into a FileError here instead
+    log = logging.getLogger("laspy")
+    if not any(isinstance(h, logging.NullHandler) for h in log.handlers):
+        log.addHandler(logging.NullHandler())
+        log.propagate = False
+    return laspy
+
+
+def _lib_error(p, what, exc) -> FileError:
+    text = _one_line(exc)
+    if "LazBackend" in text or "lazrs" in text.lower() and "import" in text.lower():
+        from ..errors import DependencyError
+
+        return DependencyError(f"{p}: decompressing LAZ needs the 'lazrs' package (or 'laszip'): "
+                               f"pip install lazrs ({text})")
+    return FileError(p, f"{what}: {text}")
+
+
+class LasChunks:
+    """A LAS/LAZ file opened for reading in chunks.
+
+    Parameters
+    ----------
+    path : path-like
+        A checked, readable file.
+
+    Attributes
+    ----------
+    header : laspy.LasHeader
+    count : int
+        The number of point records (from the header, checked against the file).
+    compressed : bool
+    """
+
+    def __init__(self, path):
+        laspy = _laspy()
+        self.path = p = Path(os.fspath(path))
+        try:
+            self._reader = laspy.open(p)
+        except Exception as exc:
+            raise _lib_error(p, "not a readable LAS/LAZ file", exc) from exc
+        h = self.header = self._reader.header
+        self.count = int(h.point_count)
+        self.compressed = bool(h.are_points_compressed)
+        if self.count == 0:
+            self.close()
+            raise FileError(p, "no points: the header declares 0 point records, expected at least 1")
+        if not self.compressed:
+            self._check_size()
+
+    def _check_size(self) -> None:
+        """An uncompressed file holds exactly ``count`` records between the point offset and the EVLRs/end."""
+        h, p = self.header, self.path
+        size = h.point_format.size
+        end = int(h.start_of_first_evlr) if getattr(h, "number_of_evlrs", 0) else p.stat().st_size
+        room = end - int(h.offset_to_point_data)
+        if room < self.count * size:
+            raise FileError(p, f"truncated: the header declares {self.count} point records of {size} bytes, "
+                               f"the file holds {max(room, 0) // size}")
+        if room - self.count * size >= size:
+            raise FileError(p, f"the header declares {self.count} point records but the file holds "
+                               f"{room // size} (point count disagrees with the header)")
+
+    def records(self, size: int = CHUNK_POINTS):
+        """Yield the point records (laspy ``ScaleAwarePointRecord``) in chunks of at most ``size``."""
+        done = 0
+        while done < self.count:
+            n = min(size, self.count - done)
+            try:
+                rec = self._reader.read_points(n)
+            except Exception as exc:
+                raise _lib_error(self.path, f"cannot read point records {done}..{done + n - 1} "
+                                            f"(corrupt or truncated data)", exc) from exc
+            if len(rec) != n:
+                raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
+                                           f"the data ends after {done + len(rec)}")
+            done += n
+            yield rec
+
+    def xyz(self, rec) -> np.ndarray:
+        """``(k, 3)`` float64 coordinates of a chunk of records: ``X·scale + offset``."""
+        h = self.header
+        out = np.empty((len(rec), 3))
+        arr = rec.array
+        for j, c in enumerate("XYZ"):
+            np.multiply(arr[c], h.scales[j], out=out[:, j])
+            out[:, j] += h.offsets[j]
+        return out
+
+    def chunks(self, size: int = CHUNK_POINTS):
+        """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
+        for rec in self.records(size):
+            yield self.xyz(rec)
+
+    def close(self) -> None:
+        try:
+            self._reader.close()
+        except Exception:  # noqa: BLE001 - closing a reader that failed to open
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def load_las(p: Path):
+    """All points of a LAS/LAZ file, ``(n, 3)`` float64 in file order (no faces)."""
+    with LasChunks(p) as src:
+        out = np.empty((src.count, 3))
+        s = 0
+        for xyz in src.chunks():
+            out[s:s + len(xyz)] = xyz
+            s += len(xyz)
+    return out, None
+
+
+# ------------------------------------------------------------------------------------------------
+# writing
+
+
+def _fit_offsets(path, mins, maxs, scales, offsets):
+    """Offsets (3,) with which every coordinate in ``[mins, maxs]`` is a 32-bit integer at ``scales``.
+
+    Keeps ``offsets`` where they still fit (an identity move rewrites the same integers), else the
+    middle of the range rounded to a multiple of the scale. Raises FileError when the range itself is
+    wider than 2³² steps of the scale.
+    """
+    out = np.array(offsets, dtype=np.float64)
+    for j, axis in enumerate("XYZ"):
+        lo, hi = (float(mins[j]) - out[j]) / scales[j], (float(maxs[j]) - out[j]) / scales[j]
+        if _INT32[0] + 1 <= lo and hi <= _INT32[1] - 1:
+            continue
+        span = (float(maxs[j]) - float(mins[j])) / scales[j]
+        if not span < 2**32 - 4:
+            raise FileError(path, f"the moved {axis} coordinates span {float(maxs[j]) - float(mins[j]):.6g}, "
+                                  f"more than 2^32 steps of the file's scale {scales[j]:g}: they cannot be stored "
+                                  f"at this resolution")
+        mid = 0.5 * (float(mins[j]) + float(maxs[j]))
+        out[j] = round(mid / scales[j]) * scales[j]
+    return out
+
+
+def _corners(mins, maxs) -> np.ndarray:
+    lo, hi = np.asarray(mins, float), np.asarray(maxs, float)
+    return np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)])
+
+
+def _quantise(path, xyz, scales, offsets, out_arr, first_index):
+    """Store ``xyz`` (k, 3) as the int32 ``X, Y, Z`` of ``out_arr``, refusing coordinates that overflow."""
+    for j, c in enumerate("XYZ"):
+        v = np.rint((xyz[:, j] - offsets[j]) / scales[j])
+        bad = ~((v >= _INT32[0]) & (v <= _INT32[1]))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise FileError(path, f"point {first_index + i}: the moved {c} coordinate {xyz[i, j]:.17g} does not fit "
+                                  f"a 32-bit integer at scale {scales[j]:g} and offset {offsets[j]:.17g}")
+        out_arr[c] = v.astype(np.int32)
+
+
+def _rotate_normals(rec, names, R) -> None:
+    """Rotate the per-point normal dimensions ``names`` (three extra-bytes fields) of a record chunk."""
+    arr = rec.array
+    n = np.stack([arr[c].astype(np.float64) for c in names], axis=1) @ R.T
+    for j, c in enumerate(names):
+        arr[c] = n[:, j].astype(arr[c].dtype)
+
+
+_NORMAL_NAMES = (("normalx", "normaly", "normalz"), ("normal_x", "normal_y", "normal_z"), ("nx", "ny", "nz"))
+
+
+def _normal_fields(point_format):
+    """The names of three floating-point extra dimensions holding normals, or None."""
+    extra = {n.lower(): n for n in point_format.extra_dimension_names}
+    for names in _NORMAL_NAMES:
+        if all(n in extra for n in names):
+            real = tuple(extra[n] for n in names)
+            if all(point_format.dimension_by_name(n).kind.name == "FloatingPoint" for n in real):
+                return real
+    return None
+
+
+def _vlr_table(fh) -> list:
+    """``[(user_id, record_id, data offset, length)]`` of the VLRs of an open LAS/LAZ file (public header)."""
+    import struct
+
+    fh.seek(94)
+    header_size, offset_to_points, count = struct.unpack("<HII", fh.read(10))
+    table, pos = [], header_size
+    for _ in range(count):
+        fh.seek(pos)
+        head = fh.read(54)
+        if len(head) < 54:
+            break
+        user, record, length = head[2:18].rstrip(b"\0"), *struct.unpack("<HH", head[18:22])
+        table.append((user, record, pos + 54, length))
+        pos += 54 + length
+        if pos > offset_to_points:
+            break
+    return table
+
+
+def _restore_vlrs(src_p: Path, out_p: Path) -> None:
+    """Give the output's VLRs the source's exact bytes where laspy rewrote them (it resets the
+    statistics of the extra-bytes descriptors); the LASzip record is the writer's own."""
+    with open(src_p, "rb") as a, open(out_p, "r+b") as b:
+        theirs, ours = _vlr_table(a), _vlr_table(b)
+        seen: dict = {}
+        for user, record, pos, length in ours:
+            if user == b"laszip encoded":
+                continue
+            k = seen[(user, record)] = seen.get((user, record), -1) + 1
+            match = [r for r in theirs if r[:2] == (user, record)]
+            if k < len(match) and match[k][3] == length:
+                a.seek(match[k][2])
+                raw = a.read(length)
+                b.seek(pos)
+                if b.read(length) != raw:
+                    b.seek(pos)
+                    b.write(raw)
+
+
+def write_moved(source_path, out_path, transform, *, chunk: int = CHUNK_POINTS) -> dict:
+    """Write ``source_path`` moved by ``transform`` to ``out_path`` (a temporary path of an OutputGroup).
+
+    Parameters
+    ----------
+    source_path : path-like
+        A LAS or LAZ file.
+    out_path : path-like
+        Where to write; ``.laz`` compresses, ``.las`` does not (the source's own kind is kept when
+        the suffixes agree).
+    transform : rotorreg.Transform
+        Applied to every point: ``x' = s·R·x + t``; floating-point normal dimensions
+        (``NormalX/Y/Z``, ``normal_x/y/z``, ``nx/ny/nz``) are rotated.
+
+    Returns
+    -------
+    dict
+        ``{"points", "offsets", "offsets_changed", "scales"}``.
+
+    Raises
+    ------
+    FileError
+        The source cannot be read, or a moved coordinate does not fit a 32-bit integer at the file's
+        scale (then nothing usable is written; the caller's OutputGroup discards the temporary file).
+    """
+    laspy = _laspy()
+    from copy import deepcopy
+
+    src_p = Path(os.fspath(source_path))
+    out_p = Path(os.fspath(out_path))
+    R = np.asarray(transform.rotation, float)
+    s = float(transform.scale)
+    t = np.asarray(transform.translation, float)
+    A = s * R.T
+    with LasChunks(src_p) as src:
+        h = deepcopy(src.header)
+        scales = np.asarray(h.scales, float)
+        moved = _corners(h.mins, h.maxs) @ A + t
+        offsets = _fit_offsets(out_p, moved.min(axis=0), moved.max(axis=0), scales, h.offsets)
+        h.offsets = offsets
+        normals = _normal_fields(h.point_format)
+        evlrs = src.header.evlrs
+        compress = out_p.suffix.lower() == ".laz"
+        if compress and h.version.minor < 4 and evlrs:
+            raise FileError(src_p, "has EVLRs, which LAZ before LAS 1.4 cannot hold")
+        try:
+            fh = open(out_p, "wb")
+        except OSError as exc:
+            raise FileError(out_p, f"cannot write: {_one_line(exc)}") from exc
+        try:
+            writer = laspy.LasWriter(fh, header=h, do_compress=compress)
+        except Exception as exc:
+            fh.close()
+            raise _lib_error(out_p, "cannot write LAS/LAZ", exc) from exc
+        ok = False
+        try:
+            done = 0
+            for rec in src.records(chunk):
+                xyz = src.xyz(rec) @ A
+                xyz += t
+                _quantise(src_p, xyz, scales, offsets, rec.array, done)
+                if normals is not None:
+                    _rotate_normals(rec, normals, R)
+                writer.write_points(laspy.PackedPointRecord(rec.array, rec.point_format))
+                done += len(rec)
+            if evlrs:
+                writer.write_evlrs(evlrs)
+            ok = True
+        finally:
+            if not ok:
+                try:
+                    writer.close()
+                except Exception:  # noqa: BLE001 - the error above is the one to report
+                    fh.close()
+        try:
+            writer.close()
+        except Exception as exc:
+            raise _lib_error(out_p, "cannot write LAS/LAZ", exc) from exc
+    _restore_vlrs(src_p, out_p)
+    return {"points": done, "offsets": offsets.tolist(), "scales": scales.tolist(),
+            "offsets_changed": bool(np.any(offsets != np.asarray(src.header.offsets)))}
+
+
+def save_las(tmp: Path, points: np.ndarray, faces, binary: bool) -> None:
+    """Write points (no faces) as a new LAS 1.4 point-format-6 file (LAZ for a ``.laz`` name).
+
+    The scale is 1e-4 per axis (0.1 mm in metres), coarser by powers of ten where a range needs it
+    to fit 32-bit integers; the offsets are the minima rounded to a multiple of the scale. Use
+    :func:`write_moved` to keep a LAS source's own records, scale and CRS.
+    """
+    laspy = _laspy()
+    pts = np.asarray(points, float)
+    if not np.isfinite(pts).all():
+        raise FileError(tmp, "LAS stores finite coordinates only: the points hold NaN or Inf")
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    scales = np.full(3, 1e-4)
+    for j in range(3):
+        while (hi[j] - lo[j]) / scales[j] > 2**31:
+            scales[j] *= 10
+    offsets = np.array([math.floor(lo[j] / scales[j]) * scales[j] for j in range(3)])
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = scales, offsets
+    rec = laspy.ScaleAwarePointRecord.zeros(len(pts), header=header)
+    _quantise(tmp, pts, scales, offsets, rec.array, 0)
+    with open(tmp, "wb") as fh, laspy.LasWriter(fh, header=header, do_compress=tmp.suffix.lower() == ".laz") as w:
+        w.write_points(laspy.PackedPointRecord(rec.array, rec.point_format))
+
+
+# ------------------------------------------------------------------------------------------------
+# CRS records
+
+_UNITS = {9001: "metre", 9002: "foot", 9003: "US survey foot", 9102: "degree"}
+_USER_DEFINED = 32767
+
+
+def _wkt_top(wkt: str):
+    """The top-level keyword, name, EPSG authority and linear unit of a WKT1 string (``None`` where absent)."""
+    m = re.match(r"\s*([A-Z_]+)\s*\[\s*\"([^\"]*)\"", wkt)
+    if not m:
+        return None, None, None, None
+    kind, name = m.group(1), m.group(2)
+    depth, start, children = 0, None, []
+    for i, ch in enumerate(wkt):
+        if ch in "[(":
+            depth += 1
+            if depth == 2:
+                start = i
+        elif ch in "])":
+            if depth == 2 and start is not None:
+                head = wkt[:start].rstrip()
+                key = re.search(r"([A-Z_]+)\s*$", head)
+                children.append((key.group(1) if key else "", wkt[start:i + 1]))
+                start = None
+            depth -= 1
+    epsg = unit = None
+    for key, body in children:
+        if key == "AUTHORITY":
+            a = re.match(r"\[\s*\"EPSG\"\s*,\s*\"?(\d+)\"?", body)
+            if a:
+                epsg = int(a.group(1))
+        elif key == "UNIT" and unit is None:
+            u = re.match(r"\[\s*\"([^\"]*)\"", body)
+            unit = u.group(1) if u else None
+        elif key in ("PROJCS", "GEOGCS", "GEOCCS") and kind == "COMPD_CS" and unit is None:
+            _, _, _, unit = _wkt_top(key + body)
+    return kind, name, epsg, unit
+
+
+def crs_info(header) -> dict | None:
+    """The CRS a LAS header declares, or ``None``.
+
+    Returns
+    -------
+    dict or None
+        ``{"epsg": int or None, "name": str or None, "units": str or None, "wkt": str or None,
+        "source": "wkt" | "geotiff" | "wkt+geotiff"}``, plus ``"geotiff": {"keys": [[id, location,
+        count, value], ...], "ascii", "doubles"}`` when the file has GeoTIFF keys. The WKT's values
+        win over the GeoTIFF keys' where both are present (as laspy's ``parse_crs`` prefers it).
+    """
+    records = list(header.vlrs) + list(header.evlrs or [])
+    wkt = keys = None
+    ascii, doubles = "", []
+    for v in records:
+        kind = type(v).__name__
+        if kind == "WktCoordinateSystemVlr" and wkt is None and v.string.strip():
+            wkt = v.string.strip()
+        elif kind == "GeoKeyDirectoryVlr" and keys is None:
+            entries = [(int(k.id), int(k.tiff_tag_location), int(k.count), int(k.value_offset)) for k in v.geo_keys]
+            keys = {e[0]: (e[1], e[3]) for e in entries}
+        elif kind == "GeoAsciiParamsVlr":
+            ascii = "\0".join(v.strings)
+        elif kind == "GeoDoubleParamsVlr":
+            doubles = [float(d.value) for d in v.doubles]
+    if wkt is None and keys is None:
+        return None
+    info = {"epsg": None, "name": None, "units": None, "wkt": wkt,
+            "source": "+".join(x for x, v in (("wkt", wkt), ("geotiff", keys)) if v is not None)}
+    if keys is not None:
+        info["geotiff"] = {"keys": [list(e) for e in entries if e[0]], "ascii": ascii, "doubles": doubles}
+        loc, offset = keys.get(1026, (None, 0))          # GTCitationGeoKey: the CRS's name, in the ASCII params
+        count = next((e[2] for e in entries if e[0] == 1026), 0)
+        if loc == 34737 and ascii:
+            info["name"] = ascii[offset:offset + count].strip("|\0 ") or None
+        def direct(key):
+            loc, value = keys.get(key, (None, None))
+            return value if loc == 0 and value not in (0, _USER_DEFINED) else None
+
+        info["epsg"] = direct(3072) or direct(2048)
+        unit = direct(3076) or direct(2054)
+        info["units"] = _UNITS.get(unit, None if unit is None else f"EPSG unit {unit}")
+    if wkt is not None:
+        _, name, epsg, unit = _wkt_top(wkt)
+        info["name"] = name
+        if epsg is not None:
+            info["epsg"] = epsg
+        if unit is not None:
+            info["units"] = unit
+    return info
+
+
+def read_crs(p: Path) -> dict | None:
+    """:func:`crs_info` of a LAS/LAZ file (reads its header and VLRs only)."""
+    with LasChunks(p) as src:
+        return crs_info(src.header)
+
+
+LOADERS = {".las": load_las, ".laz": load_las}
+SAVERS = {".las": save_las, ".laz": save_las}
+#: Suffix → a chunked reader (an object with ``count``, ``chunks(size)`` and ``close()``).
+CHUNKED = {".las": LasChunks, ".laz": LasChunks}
