@@ -143,7 +143,7 @@ def write_moved(geom: io.Geometry, tmp, transform, shown) -> None:
         io.save(tmp, transform.apply(geom.points), geom.faces)
         return
     try:
-        mover(geom.path, tmp, transform)
+        mover(geom.path, tmp, transform, **(getattr(geom, "selection", None) or {}))
     except FileError as exc:        # name the user's output, never the temporary file
         if exc.path == str(tmp):
             raise FileError(shown, exc.message) from exc

@@ -266,7 +266,7 @@ def test_import_is_cheap():
 def test_supported_suffixes():
     assert set(rio.SUPPORTED_SUFFIXES) == {
         ".ply", ".obj", ".off", ".stl", ".glb", ".gltf", ".pcd", ".xyz", ".xyzn", ".xyzrgb",
-        ".pts", ".txt", ".csv", ".npy", ".las", ".laz",
+        ".pts", ".txt", ".csv", ".npy", ".las", ".laz", ".e57",
     }  # fmt: skip
     assert all(s == s.lower() and s.startswith(".") for s in rio.SUPPORTED_SUFFIXES)
     assert set(rio.SAVE_SUFFIXES) <= set(rio.SUPPORTED_SUFFIXES)

@@ -76,7 +76,7 @@ from ..errors import FileError, InputError, RotorregError
 from ..files import atomic_output
 from ..files import check_readable as _check_readable
 from ..files import one_line as _one_line
-from . import las, mesh, obj, pcd, ply, text
+from . import e57, las, mesh, obj, pcd, ply, text
 from ._common import _check_faces, _check_points
 from .pairs import load_correspondences, load_weights
 
@@ -114,6 +114,9 @@ class Geometry:
     format : str
         The format, from the suffix without the dot: ``"ply"``, ``"obj"``, ``"pcd"``, ``"xyz"``,
         ``"npy"``...
+    selection : dict or None
+        Which part of a multi-scan file was read (E57: ``{"scan": index, "frame": "world" | "scan"}``),
+        passed on to the file's moved writer and CRS reader; ``None`` for other formats.
 
     Notes
     -----
@@ -124,6 +127,7 @@ class Geometry:
     faces: np.ndarray | None
     path: str
     format: str
+    selection: dict | None = None
 
     def __post_init__(self):
         pts = np.ascontiguousarray(self.points, dtype=np.float64)
@@ -162,16 +166,17 @@ def _merge(modules, table: str) -> dict:
 
 
 # two module orders: they keep SUPPORTED_SUFFIXES and SAVE_SUFFIXES in their former order (error messages list them)
-_LOADERS = _merge((ply, obj, mesh, pcd, text, las), "LOADERS")
-_SAVERS = _merge((ply, text, obj, mesh, pcd, las), "SAVERS")
+_LOADERS = _merge((ply, obj, mesh, pcd, text, las, e57), "LOADERS")
+_SAVERS = _merge((ply, text, obj, mesh, pcd, las, e57), "SAVERS")
 #: Source format → the function writing that file moved, keeping everything else of it (the output
 #: must be of the same family: LAS or LAZ for a LAS/LAZ source).
-_MOVERS = {"las": (las.write_moved, (".las", ".laz")), "laz": (las.write_moved, (".las", ".laz"))}
+_MOVERS = {"las": (las.write_moved, (".las", ".laz")), "laz": (las.write_moved, (".las", ".laz")),
+           "e57": (e57.write_moved, (".e57",))}
 #: Source format → the function reading the CRS a file declares (``None`` when it declares none).
-_CRS_READERS = {"las": las.read_crs, "laz": las.read_crs}
+_CRS_READERS = {"las": las.read_crs, "laz": las.read_crs, "e57": e57.read_crs}
 
 #: Loaders that take the ``scan`` and ``frame`` keywords (files holding several scans).
-_SCAN_LOADERS = ()
+_SCAN_LOADERS = (e57.load_e57,)
 
 #: Suffixes :func:`load` reads (lower case, with the dot); matching ignores case.
 SUPPORTED_SUFFIXES: tuple[str, ...] = tuple(_LOADERS)
@@ -218,8 +223,9 @@ def load(path, *, scan: int | None = None, e57_frame: str = "world") -> Geometry
         )
     p = _check_readable(p)
     fmt = suffix[1:]
+    selection = {"scan": scan, "frame": e57_frame} if loader in _SCAN_LOADERS else None
     try:
-        points, faces = loader(p, scan=scan, frame=e57_frame) if loader in _SCAN_LOADERS else loader(p)
+        points, faces = loader(p, **selection) if selection else loader(p)
     except RotorregError:
         raise
     except Exception as exc:  # a library's own error: wrap it, never let it leak
@@ -228,7 +234,7 @@ def load(path, *, scan: int | None = None, e57_frame: str = "world") -> Geometry
     if len(points) == 0:
         raise FileError(p, "no points: the file holds 0 vertices, expected at least 1")
     faces = None if faces is None else _check_faces(faces, len(points), path=p)
-    return Geometry(points=points, faces=faces, path=str(path), format=fmt)
+    return Geometry(points=points, faces=faces, path=str(path), format=fmt, selection=selection)
 
 
 #: Suffixes :func:`save` writes (lower case, with the dot).
@@ -287,7 +293,7 @@ def save(path, points, faces=None, *, binary: bool = True) -> None:
 
 
 def moved_writer(source_format: str, out_path):
-    """The function ``f(source_path, out_path, transform) -> dict`` that writes a source file of
+    """The function ``f(source_path, out_path, transform, **selection) -> dict`` that writes a source file of
     ``source_format`` moved and otherwise unchanged into ``out_path``'s format, or ``None`` when that
     format pair has none (then the points are saved with :func:`save`)."""
     entry = _MOVERS.get(source_format)
@@ -300,4 +306,4 @@ def read_crs(geometry: Geometry) -> dict | None:
     """The coordinate reference system a loaded file declares (see :func:`rotorreg.io.las.crs_info`), or
     ``None`` for a format without CRS records or a file that declares none."""
     reader = _CRS_READERS.get(geometry.format)
-    return None if reader is None else reader(Path(geometry.path))
+    return None if reader is None else reader(Path(geometry.path), **(getattr(geometry, "selection", None) or {}))

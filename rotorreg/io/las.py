@@ -465,7 +465,7 @@ def crs_info(header) -> dict | None:
     return info
 
 
-def read_crs(p: Path) -> dict | None:
+def read_crs(p: Path, **_) -> dict | None:
     """:func:`crs_info` of a LAS/LAZ file (reads its header and VLRs only)."""
     with LasChunks(p) as src:
         return crs_info(src.header)
