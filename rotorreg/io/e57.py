@@ -31,12 +31,12 @@ import numpy as np
 
 from ..errors import FileError, UsageError
 from ..files import one_line
+from ._common import _require
 
 
 def _one_line(exc) -> str:
     """One line of a libE57 exception, without the debug text it appends after ``****``."""
     return one_line(exc).split(" **** ")[0]
-from ._common import _require
 
 __all__ = ["load_e57", "write_moved", "read_crs", "LOADERS", "SAVERS"]
 
