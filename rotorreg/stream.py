@@ -3,11 +3,10 @@ metrics in a second, never both files in memory.
 
 What the estimators need is the cross-covariance ``B``, the sums of squares and the centroids
 (docs/method.md; :data:`rotorreg.estimators.ESTIMATORS` ``solve(b, spp, sqq, single)``). Here they
-are accumulated chunk by chunk: each chunk is shifted by a provisional centre (the first chunk's
-mean, which removes georeferenced offsets of ~1e6 before any product), centred at its own mean, and
-merged into the running sums with the pairwise update of Chan, Golub and LeVeque (1979):
-``B ← B + B_c + (W·W_c/(W + W_c)) δp δqᵀ``. That is at least as accurate as the in-memory path's
-single provisional centre.
+are accumulated chunk by chunk: each chunk is shifted by a provisional centre of its own (the mean of
+a strided sample of it, as the in-memory path does for the whole set, which removes georeferenced
+offsets of ~1e6 before any product), centred exactly, and merged into the running sums with the
+pairwise update of Chan, Golub and LeVeque (1979): ``B ← B + B_c + (W·W_c/(W + W_c)) δp δqᵀ``.
 
 Readers (:func:`open_chunks`): LAS/LAZ (:class:`rotorreg.io.las.LasChunks`) and ``.npy`` (read in
 chunks from the file, no memory map). Points pair by index, or through a correspondence file: then
@@ -40,6 +39,7 @@ __all__ = ["AUTO_STREAM_POINTS", "CHUNK", "streamable", "point_count", "open_chu
 AUTO_STREAM_POINTS = 5_000_000
 #: Pairs per chunk.
 CHUNK = 1 << 20
+_BLOCK = 32768
 #: Up to this many pairs the residuals are kept as float64 for the median, above it as float32.
 EXACT_MEDIAN_PAIRS = 4 << 20
 
@@ -131,47 +131,62 @@ def point_count(path) -> int | None:
 
 
 class _Moments:
-    """Running weighted moments of paired chunks (Chan et al.'s pairwise update)."""
+    """Running weighted moments of paired chunks: each chunk is shifted by its own provisional centre
+    (the mean of a strided sample of it; the subtraction is exact for coordinates far from zero),
+    reduced to its centred 6×6 Gram matrix of ``[p, q]`` by one BLAS product, and merged by the
+    pairwise update of Chan, Golub and LeVeque, with every mean kept relative to the first chunk's
+    centre, so no sum ever carries the data's offset."""
 
     def __init__(self):
+        self.G = np.zeros((6, 6))       # centred Gram matrix of [p, q] so far
+        self.origin = None              # (6,) the first chunk's provisional centre
+        self.mean = None                # (6,) weighted mean so far, relative to origin
         self.total = 0.0
-        self.mp = self.mq = None         # means, relative to the provisional centres c0, d0
-        self.c0 = self.d0 = None
-        self.B = np.zeros((3, 3))
-        self.spp = self.sqq = 0.0
+        self._buf = None
 
     def add(self, P, Q, w):
-        if self.c0 is None:
-            self.c0, self.d0 = P.mean(axis=0), Q.mean(axis=0)
-            self.mp, self.mq = np.zeros(3), np.zeros(3)
-        x = P - self.c0
-        y = Q - self.d0
+        for s in range(0, len(P), _BLOCK):      # short BLAS sums: rounding grows with the length summed
+            self._add(P[s:s + _BLOCK], Q[s:s + _BLOCK], None if w is None else w[s:s + _BLOCK])
+
+    def _add(self, P, Q, w):
+        k = len(P)
+        step = max(1, k // 1024)
+        c = np.concatenate([P[::step].mean(axis=0), Q[::step].mean(axis=0)])
+        if self._buf is None or len(self._buf) < k:
+            self._buf = np.empty((k, 6))
+        M = self._buf[:k]
+        np.subtract(P, c[:3], out=M[:, :3])
+        np.subtract(Q, c[3:], out=M[:, 3:])
         if w is None:
-            wc = float(len(x))
-            mx, my = x.mean(axis=0), y.mean(axis=0)
-            x -= mx
-            y -= my
-            Bc = x.T @ y
-            spp, sqq = float(np.einsum("ij,ij->", x, x)), float(np.einsum("ij,ij->", y, y))
+            wc = float(k)
+            G = M.T @ M
+            s = M.sum(axis=0)
         else:
             wc = float(w.sum())
             if wc == 0:
                 return
-            mx, my = (w @ x) / wc, (w @ y) / wc
-            x -= mx
-            y -= my
-            wy = y * w[:, None]
-            Bc = x.T @ wy
-            spp, sqq = float(np.einsum("i,ij,ij->", w, x, x)), float(np.einsum("ij,ij->", wy, y))
+            G = M.T @ (M * w[:, None])
+            s = w @ M
+        mu = s / wc
+        G -= wc * np.outer(mu, mu)
+        if self.origin is None:
+            self.origin = c
+        mu += c - self.origin           # c − origin: exact (Sterbenz) for coordinates far from zero
+        if self.mean is None:
+            self.G, self.mean, self.total = G, mu, wc
+            return
         n = self.total + wc
-        f = self.total * wc / n
-        dx, dy = mx - self.mp, my - self.mq
-        self.B += Bc + f * np.outer(dx, dy)
-        self.spp += spp + f * float(dx @ dx)
-        self.sqq += sqq + f * float(dy @ dy)
-        self.mp += dx * (wc / n)
-        self.mq += dy * (wc / n)
+        d = mu - self.mean
+        self.G += G + (self.total * wc / n) * np.outer(d, d)
+        self.mean = self.mean + d * (wc / n)
         self.total = n
+
+    def result(self):
+        """``(b (9,), spp, sqq, centroid_source, centroid_target)`` of the centred pairs."""
+        G = self.G
+        b = tuple(G[:3, 3:].ravel().tolist())
+        centroid = self.origin + self.mean
+        return b, float(np.trace(G[:3, :3])), float(np.trace(G[3:, 3:])), centroid[:3], centroid[3:]
 
 
 def _nonfinite(path, A, first_index):
@@ -181,36 +196,94 @@ def _nonfinite(path, A, first_index):
                       "in its chunk); use --drop-invalid to drop those pairs")
 
 
-def _pairs(source, target, si, ti, weights, size):
-    """Yield ``(P, Q, w, first pair index)`` chunks of the pairs."""
-    if si is None:
-        with open_chunks(source) as a, open_chunks(target) as b:
-            if a.count != b.count:
-                raise InputError(f"{source} has {a.count} points and {target} has {b.count}: without "
-                                 "--correspondences points pair by index, so the counts must be equal")
+class _Replay:
+    """The chunks of one file, pass after pass: the first pass reads the file; later ones read it again,
+    or, for a compressed file (where decoding is the cost), replay a temporary spill of its stored
+    integers (12 bytes per point, on disk, never in memory)."""
+
+    def __init__(self, reader):
+        self.reader = reader
+        self.count = reader.count
+        self._spill = None
+        self._passes = 0
+
+    def chunks(self, size):
+        r = self.reader
+        first = self._passes == 0
+        self._passes += 1
+        if not getattr(r, "compressed", False) or not hasattr(r, "integers"):
+            yield from r.chunks(size)
+            return
+        if first:
+            import tempfile
+
+            self._spill = tempfile.TemporaryFile(prefix="rotorreg-stream-")
+            for ints in r.integers(size):
+                self._spill.write(memoryview(np.ascontiguousarray(ints)).cast("B"))
+                yield r.scale(ints[:, 0], ints[:, 1], ints[:, 2])
+            return
+        self._spill.seek(0)
+        buf = np.empty((min(size, self.count), 3), dtype=np.int32)
+        done = 0
+        while done < self.count:
+            k = min(len(buf), self.count - done)
+            self._spill.readinto(memoryview(buf[:k]).cast("B"))
+            yield r.scale(buf[:k, 0], buf[:k, 1], buf[:k, 2])
+            done += k
+
+    def close(self):
+        if self._spill is not None:
+            self._spill.close()
+        self.reader.close()
+
+
+class _Pairs:
+    """The pairs of two files in chunks ``(P, Q, w, first pair index)``, by index or through correspondences
+    (then gathered once, on the first pass)."""
+
+    def __init__(self, source, target, si, ti, weights, size):
+        self.source, self.target, self.weights, self.size = source, target, weights, size
+        self.a, self.b = _Replay(open_chunks(source)), None
+        try:
+            self.b = _Replay(open_chunks(target))
+        except BaseException:
+            self.a.close()
+            raise
+        self.counts = (self.a.count, self.b.count)
+        self.si, self.ti = si, ti
+        self._gathered = None
+
+    def __iter__(self):
+        size, w = self.size, self.weights
+        if self.si is None:
             start = 0
-            for P, Q in zip(a.chunks(size), b.chunks(size)):
-                w = None if weights is None else weights[start:start + len(P)]
-                yield P, Q, w, start
+            for P, Q in zip(self.a.chunks(size), self.b.chunks(size)):
+                yield P, Q, None if w is None else w[start:start + len(P)], start
                 start += len(P)
-        return
-    P, Q = _gather(source, si, size), _gather(target, ti, size)
-    for s in range(0, len(P), size):
-        yield P[s:s + size], Q[s:s + size], None if weights is None else weights[s:s + size], s
+            return
+        if self._gathered is None:
+            self._gathered = (_gather(self.a, self.si, size), _gather(self.b, self.ti, size))
+        P, Q = self._gathered
+        for s in range(0, len(P), size):
+            yield P[s:s + size], Q[s:s + size], None if w is None else w[s:s + size], s
+
+    def close(self):
+        for r in (self.a, self.b):
+            if r is not None:
+                r.close()
 
 
-def _gather(path, index, size):
-    """``points[index]`` of a file read in chunks (one pass; ``index`` checked against the count)."""
+def _gather(replay, index, size):
+    """``points[index]`` of a file read in chunks (one pass; ``index`` already checked against the count)."""
     out = np.empty((len(index), 3))
     order = np.argsort(index, kind="stable")
     sorted_index = index[order]
-    with open_chunks(path) as r:
-        start = 0
-        for chunk in r.chunks(size):
-            lo, hi = np.searchsorted(sorted_index, [start, start + len(chunk)])
-            sel = order[lo:hi]
-            out[sel] = chunk[index[sel] - start]
-            start += len(chunk)
+    start = 0
+    for chunk in replay.chunks(size):
+        lo, hi = np.searchsorted(sorted_index, [start, start + len(chunk)])
+        sel = order[lo:hi]
+        out[sel] = chunk[index[sel] - start]
+        start += len(chunk)
     return out
 
 
@@ -259,19 +332,24 @@ def fit_streamed(source, target, *, correspondences=None, weights=None, scale=Fa
     InputError, FileError, DegenerateError
         As the in-memory path does.
     """
+    pairs = _Pairs(source, target, None, None, None, size)
+    try:
+        return _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_degenerate, sample_points)
+    finally:
+        pairs.close()
+
+
+def _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_degenerate, sample_points):
     from .io import load_correspondences, load_weights
 
-    ns, nt = (open_chunks(p) for p in (source, target))
-    counts = (ns.count, nt.count)
-    ns.close()
-    nt.close()
-    si = ti = w = None
+    source, target, counts = pairs.source, pairs.target, pairs.counts
+    w = None
     if correspondences is not None:
-        si, ti, w = load_correspondences(correspondences, *counts)
+        pairs.si, pairs.ti, w = load_correspondences(correspondences, *counts)
     elif counts[0] != counts[1]:
         raise InputError(f"{source} has {counts[0]} points and {target} has {counts[1]}: without "
                          "--correspondences points pair by index, so the counts must be equal")
-    npairs = counts[0] if si is None else len(si)
+    npairs = counts[0] if pairs.si is None else len(pairs.si)
     if weights is not None:
         if w is not None:
             from .errors import UsageError
@@ -282,57 +360,31 @@ def fit_streamed(source, target, *, correspondences=None, weights=None, scale=Fa
         if not np.isfinite(w).all() or (w < 0).any() or not (w > 0).any():
             raise InputError("weights must be finite, non-negative and not all zero")
         w = np.ldexp(w, -np.frexp(w.max())[1])     # as the in-memory path: largest weight in [1/2, 1)
+    pairs.weights = w
 
     # pass 1: the moments
     m = _Moments()
     dropped = 0
-    for P, Q, wc, start in _pairs(source, target, si, ti, w, size):
+    step = max(1, math.ceil(npairs / sample_points)) if sample_points else npairs + 1
+    sample_p, sample_q = [], []
+    for P, Q, wc, start in pairs:
         P, Q, wc, d = _clean(P, Q, wc, start, source, target, drop_invalid)
         dropped += d
         if len(P):
             m.add(P, Q, wc)
-    if m.total == 0 or m.c0 is None:
+            first = (-(start - dropped + d)) % step
+            sample_p.append(P[first::step].copy())
+            sample_q.append(Q[first::step].copy())
+    if not m.total > 0:
         raise InputError("every pair has NaN or Inf coordinates or zero weight, nothing left to align")
-    b = tuple(m.B.ravel().tolist())
-    est = ESTIMATORS[method].solve(b, m.spp, m.sqq, True)
+    b, spp, sqq, cp, cq = m.result()
+    est = ESTIMATORS[method].solve(b, spp, sqq, True)
     R = est.rotation if est.rotation is not None else np.array(rotation_entries(*est.quaternion)).reshape(3, 3)
     R = np.asarray(R, dtype=np.float64)
-    s = float(est.mu1) / m.spp if scale and m.spp > 0 else 1.0
-    cp, cq = m.c0 + m.mp, m.d0 + m.mq
+    s = float(est.mu1) / spp if scale and spp > 0 else 1.0
     t = cq - s * (R @ cp)
     T = Transform(R, t, s, quaternion=np.asarray(est.quaternion))
 
-    # pass 2: residuals before and after, and the sample
-    n = npairs - dropped
-    step = max(1, math.ceil(n / sample_points)) if sample_points else n + 1
-    r32 = np.empty(n, dtype=np.float64 if n <= EXACT_MEDIAN_PAIRS else np.float32)
-    ss_before = ss_after = 0.0
-    top = 0.0
-    k = 0
-    sample_p, sample_q = [], []
-    A = s * R.T
-    for P, Q, wc, start in _pairs(source, target, si, ti, w, size):
-        P, Q, wc, _ = _clean(P, Q, wc, start, source, target, True)
-        if not len(P):
-            continue
-        d0 = Q - P
-        d1 = Q - (P @ A + t)
-        rb = np.einsum("ij,ij->i", d0, d0)
-        ra = np.einsum("ij,ij->i", d1, d1)
-        if wc is None:
-            ss_before += float(rb.sum())
-            ss_after += float(ra.sum())
-        else:
-            ss_before += float(wc @ rb)
-            ss_after += float(wc @ ra)
-        ra = np.sqrt(ra)
-        top = max(top, float(ra.max()))
-        r32[k:k + len(ra)] = ra
-        first = (-k) % step
-        sample_p.append(P[first::step])
-        sample_q.append(Q[first::step])
-        k += len(ra)
-    total = m.total
     Ps, Qs = np.concatenate(sample_p), np.concatenate(sample_q)
     if est.gap < DEGENERATE_BELOW and not allow_degenerate:
         reason = (f"the rotation is not determined by the data: {_degenerate_reason(Ps, None, None, True)} "
@@ -341,6 +393,35 @@ def fit_streamed(source, target, *, correspondences=None, weights=None, scale=Fa
                               degeneracy=float(est.gap))
         err.reason = reason
         raise err
+
+    # pass 2: residuals before and after
+    n = npairs - dropped
+    r32 = np.empty(n, dtype=np.float64 if n <= EXACT_MEDIAN_PAIRS else np.float32)
+    ss_before = ss_after = 0.0
+    top = 0.0
+    k = 0
+    A = s * R.T
+    for P, Q, wc, start in pairs:
+        P, Q, wc, _ = _clean(P, Q, wc, start, source, target, True)
+        if not len(P):
+            continue
+        d1 = P @ A
+        d1 += t
+        np.subtract(Q, d1, out=d1)
+        d0 = Q - P
+        rb = np.einsum("ij,ij->i", d0, d0)
+        ra = np.einsum("ij,ij->i", d1, d1)
+        if wc is None:
+            ss_before += float(rb.sum())
+            ss_after += float(ra.sum())
+        else:
+            ss_before += float(wc @ rb)
+            ss_after += float(wc @ ra)
+        np.sqrt(ra, out=ra)
+        top = max(top, float(ra.max()))
+        r32[k:k + len(ra)] = ra
+        k += len(ra)
+    total = m.total
     data = T.to_dict()
     data["centroid_source"] = cp.tolist()
     data["centroid_target"] = cq.tolist()

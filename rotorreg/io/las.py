@@ -123,18 +123,51 @@ class LasChunks:
 
     def xyz(self, rec) -> np.ndarray:
         """``(k, 3)`` float64 coordinates of a chunk of records: ``X·scale + offset``."""
+        arr = rec.array if hasattr(rec, "array") else rec
+        return self.scale(arr["X"], arr["Y"], arr["Z"])
+
+    def scale(self, X, Y, Z) -> np.ndarray:
+        """``(k, 3)`` float64 ``X·scale + offset`` of the stored integers."""
         h = self.header
-        out = np.empty((len(rec), 3))
-        arr = rec.array
-        for j, c in enumerate("XYZ"):
-            np.multiply(arr[c], h.scales[j], out=out[:, j])
+        out = np.empty((len(X), 3))
+        for j, col in enumerate((X, Y, Z)):
+            np.multiply(col, h.scales[j], out=out[:, j])
             out[:, j] += h.offsets[j]
         return out
 
+    def integers(self, size: int = CHUNK_POINTS):
+        """Yield the stored ``X, Y, Z`` as ``(k, 3)`` int32 chunks in file order.
+
+        An uncompressed file is read straight into a reused record buffer (no decoding is needed, and
+        nothing but the chunk is held); a LAZ file through laspy's decompressor.
+        """
+        if self.compressed:
+            for rec in self.records(size):
+                a = rec.array
+                yield np.stack([a["X"], a["Y"], a["Z"]], axis=1)
+            return
+        h = self.header
+        buf = np.empty(min(size, self.count), dtype=h.point_format.dtype())
+        raw = buf.view(np.uint8)
+        out = np.empty((len(buf), 3), dtype=np.int32)
+        with open(self.path, "rb") as fh:
+            fh.seek(int(h.offset_to_point_data))
+            done = 0
+            while done < self.count:
+                k = min(len(buf), self.count - done)
+                got = fh.readinto(raw[:k * buf.itemsize])
+                if got != k * buf.itemsize:
+                    raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
+                                               f"the data ends after {done + got // buf.itemsize}")
+                for j, c in enumerate("XYZ"):
+                    out[:k, j] = buf[c][:k]
+                done += k
+                yield out[:k]
+
     def chunks(self, size: int = CHUNK_POINTS):
         """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
-        for rec in self.records(size):
-            yield self.xyz(rec)
+        for ints in self.integers(size):
+            yield self.scale(ints[:, 0], ints[:, 1], ints[:, 2])
 
     def close(self) -> None:
         try:
