@@ -175,8 +175,9 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     Files that declare a coordinate reference system (LAS/LAZ, E57) must declare the same one unless
     ``ignore_crs``; the JSON records each file's CRS and the target's units. ``stream`` (``None``:
     automatic for files of :data:`rotorreg.stream.AUTO_STREAM_POINTS` points or more) aligns in
-    passes over chunks, never holding both files (:func:`rotorreg.stream.align_streamed`). ``scan`` and
-    ``e57_frame`` pick an E57 file's scan and whether its pose is applied (:mod:`rotorreg.io.e57`).
+    passes over chunks, never holding both files (:func:`rotorreg.stream.fit_streamed`). ``scan`` (one index
+    for both files, or a ``(source, target)`` pair with ``None`` for "the only scan") and ``e57_frame``
+    pick an E57 file's scan and whether its pose is applied (:mod:`rotorreg.io.e57`).
     """
     inputs = {"SOURCE": source, "TARGET": target, "--correspondences": correspondences, "--weights": weights}
     outputs = {"--output": output, "--matrix-out": matrix_out, "--aligned": aligned, "--rerun": rerun,
@@ -186,17 +187,17 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         raise UsageError("--inliers-out needs --robust (huber, cauchy or tls)")
     if inlier_threshold is not None and robust is None:
         raise UsageError("--inlier-threshold needs --robust (huber, cauchy or tls)")
+    scans = scan if isinstance(scan, tuple) else (scan, scan)
     if scan is not None and not any(Path(p).suffix.lower() == ".e57" for p in (source, target)):
         raise UsageError(f"--scan {scan}: applies to E57 files, and neither SOURCE nor TARGET is one")
 
-    scan_options = {"scan": scan, "e57_frame": e57_frame}
     if use_stream(source, target, stream, robust):
         return _align_streamed(source, target, output=output, matrix_out=matrix_out, aligned=aligned, rerun=rerun,
                                correspondences=correspondences, weights=weights, scale=scale, method=method,
                                invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
                                rerun_up=rerun_up, rerun_max_points=rerun_max_points, ignore_crs=ignore_crs)
-    src = io.load(source, **scan_options)
-    tgt = io.load(target, **scan_options)
+    src = io.load(source, scan=scans[0], e57_frame=e57_frame)
+    tgt = io.load(target, scan=scans[1], e57_frame=e57_frame)
     crs = (io.read_crs(src), io.read_crs(tgt))
     crs_warnings = check_crs(str(source), crs[0], str(target), crs[1], ignore=ignore_crs)
     P, Q, w, info = pair_points(src, tgt, correspondences=correspondences, weights=weights,

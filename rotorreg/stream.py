@@ -52,7 +52,9 @@ class NpyChunks:
         self._fh = open(p, "rb")
         try:
             version = np.lib.format.read_magic(self._fh)
-            shape, fortran, dtype = np.lib.format._read_array_header(self._fh, version)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(self._fh)
         except Exception as exc:
             self._fh.close()
             raise FileError(p, f"not a .npy file: {exc}") from exc

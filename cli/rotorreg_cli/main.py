@@ -58,6 +58,17 @@ def _finite(ctx, param, value):
     return value
 
 
+def _scan_option(ctx, param, value):
+    """``--scan N`` (both files) or ``--scan S:T`` (source, target; an empty side is the file's only scan)."""
+    if value is None:
+        return None
+    parts = value.split(":")
+    if len(parts) > 2 or not all(p.strip().isdigit() or p.strip() == "" for p in parts) or value.strip() in ("", ":"):
+        raise click.BadParameter(f"expected N or S:T with non-negative integers, got {value!r}")
+    numbers = tuple(int(p) if p.strip() else None for p in parts)
+    return numbers[0] if len(numbers) == 1 else numbers
+
+
 def _choices(table) -> str:
     return "; ".join(f"{name}: {entry.summary}" for name, entry in table.items())
 
@@ -116,8 +127,9 @@ def estimation_options(fn):
 @click.option("--stream/--no-stream", default=None,
               help="Read the files in chunks, never both in memory (LAS/LAZ, binary PLY, NPY) "
                    "[default: automatic from 5,000,000 points].")
-@click.option("--scan", type=click.IntRange(min=0),
-              help="E57: the scan to read (0-based) [default: the only one].")
+@click.option("--scan", callback=_scan_option, metavar="N|S:T",
+              help="E57: the scan to read (0-based), N for both files or S:T for source and target "
+                   "(either side may be empty) [default: the only one].")
 @click.option("--e57-frame", type=click.Choice(["world", "scan"]), default="world", show_default=True,
               help="E57: points with the scan's pose applied (world) or in the scan's own frame.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
