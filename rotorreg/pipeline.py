@@ -308,7 +308,7 @@ def _align_streamed(source, target, *, output, matrix_out, aligned, rerun, corre
     try:
         fit = fit_streamed(source, target, correspondences=correspondences, weights=weights, scale=scale,
                            method=method, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
-                           sample_points=rerun_max_points or DEFAULT_MAX_POINTS)
+                           sample_points=(rerun_max_points or DEFAULT_MAX_POINTS) if rerun is not None else 10_000)
     except DegenerateError as exc:
         raise _degenerate(source, target, exc) from exc
     warnings += _fit_warnings(fit.dropped, fit.degeneracy)

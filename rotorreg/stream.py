@@ -38,7 +38,7 @@ __all__ = ["AUTO_STREAM_POINTS", "CHUNK", "streamable", "point_count", "open_chu
 #: ``stream=None`` streams when both files can be streamed and one holds at least this many points.
 AUTO_STREAM_POINTS = 5_000_000
 #: Pairs per chunk.
-CHUNK = 1 << 20
+CHUNK = 1 << 18
 _BLOCK = 32768
 #: Up to this many pairs the residuals are kept as float64 for the median, above it as float32.
 EXACT_MEDIAN_PAIRS = 4 << 20

@@ -89,6 +89,12 @@ class LasChunks:
         if self.count == 0:
             self.close()
             raise FileError(p, "no points: the header declares 0 point records, expected at least 1")
+        try:
+            with open(p, "rb") as fh:
+                _vlr_table(fh, p)
+        except FileError:
+            self.close()
+            raise
         if not self.compressed:
             self._check_size()
 
@@ -258,14 +264,18 @@ def _normal_fields(point_format):
     return None
 
 
-def _vlr_table(fh) -> list:
-    """``[(user_id, record_id, data offset, length)]`` of the VLRs of an open LAS/LAZ file (public header)."""
+def _vlr_table(fh, path=None) -> list:
+    """``[(user_id, record_id, data offset, length)]`` of the VLRs of an open LAS/LAZ file (public header).
+
+    With ``path``, a VLR that runs past the start of the point data raises FileError (a corrupt record
+    length, which laspy reads through into the points).
+    """
     import struct
 
     fh.seek(94)
     header_size, offset_to_points, count = struct.unpack("<HII", fh.read(10))
     table, pos = [], header_size
-    for _ in range(count):
+    for i in range(count):
         fh.seek(pos)
         head = fh.read(54)
         if len(head) < 54:
@@ -274,6 +284,11 @@ def _vlr_table(fh) -> list:
         table.append((user, record, pos + 54, length))
         pos += 54 + length
         if pos > offset_to_points:
+            if path is not None:
+                name = user.decode("ascii", "replace")
+                raise FileError(path, f"corrupt VLR {i} ({name!r}, record {record}): its {length} bytes run "
+                                      f"{pos - offset_to_points} bytes past the start of the point data "
+                                      f"(offset {offset_to_points})")
             break
     return table
 
