@@ -16,7 +16,7 @@ import numpy as np
 from . import __version__, io
 from .crs import check_crs
 from .errors import DegenerateError, FileError, InputError, NonFiniteError, UsageError
-from .files import STDOUT, OutputGroup, atomic_output, check_output, same_file
+from .files import STDOUT, OutputGroup, atomic_output, check_output, check_readable, same_file
 from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
 from .transform import Transform
 
@@ -134,16 +134,16 @@ def add_crs(data: dict, source_crs, target_crs) -> None:
     data["units"] = None if target_crs is None else target_crs.get("units")
 
 
-def write_moved(geom: io.Geometry, tmp, transform, shown) -> None:
+def write_moved(geom: io.Geometry, tmp, transform, shown) -> dict:
     """Write ``geom`` moved by ``transform`` into ``tmp`` (a staged file for the output ``shown``): the
     source file itself, moved, where its format has a writer for that (LAS/LAZ, E57), else its points
-    (and faces) saved in the output's format."""
+    (and faces) saved in the output's format. Returns what the writer reports (``{"points": n, ...}``)."""
     mover = io.moved_writer(geom.format, shown)
     if mover is None:
         io.save(tmp, transform.apply(geom.points), geom.faces)
-        return
+        return {"points": len(geom.points)}
     try:
-        mover(geom.path, tmp, transform, **(getattr(geom, "selection", None) or {}))
+        return mover(geom.path, tmp, transform, **(getattr(geom, "selection", None) or {}))
     except FileError as exc:        # name the user's output, never the temporary file
         if exc.path == str(tmp):
             raise FileError(shown, exc.message) from exc
@@ -372,9 +372,16 @@ def apply_file(transform: PathLike, input_path: PathLike, output: PathLike, *, i
     T = Transform.load(transform)
     if invert:
         T = T.inverse()
-    geom = io.load(input_path)
-    with atomic_output(output) as tmp:
-        write_moved(geom, tmp, T, output)
-    kind = f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
+    ref = _FileRef(input_path)
+    if io.moved_writer(ref.format, output) is not None:        # the file itself, moved, streamed
+        check_readable(input_path)
+        with atomic_output(output) as tmp:
+            info = write_moved(ref, tmp, T, output)
+        n, kind = info["points"], f"{ref.format.upper()} records kept"
+    else:
+        geom = io.load(input_path)
+        with atomic_output(output) as tmp:
+            write_moved(geom, tmp, T, output)
+        n, kind = len(geom.points), f"mesh ({len(geom.faces)} faces)" if geom.is_mesh else "point cloud"
     inverse = "the inverse of " if invert else ""
-    return f"wrote {output}: {len(geom.points)} points, {kind}, mapped by {inverse}{transform}"
+    return f"wrote {output}: {n} points, {kind}, mapped by {inverse}{transform}"

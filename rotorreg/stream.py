@@ -222,7 +222,7 @@ class _Replay:
             self._spill = tempfile.TemporaryFile(prefix="rotorreg-stream-")
             for ints in r.integers(size):
                 self._spill.write(memoryview(np.ascontiguousarray(ints)).cast("B"))
-                yield r.scale(ints[:, 0], ints[:, 1], ints[:, 2])
+                yield r.scale(ints)
             return
         self._spill.seek(0)
         buf = np.empty((min(size, self.count), 3), dtype=np.int32)
@@ -230,7 +230,7 @@ class _Replay:
         while done < self.count:
             k = min(len(buf), self.count - done)
             self._spill.readinto(memoryview(buf[:k]).cast("B"))
-            yield r.scale(buf[:k, 0], buf[:k, 1], buf[:k, 2])
+            yield r.scale(buf[:k])
             done += k
 
     def close(self):
@@ -301,6 +301,9 @@ class StreamFit:
 
 def _clean(P, Q, w, start, source, target, drop_invalid):
     """Drop (or refuse) pairs with NaN/Inf; returns ``(P, Q, w, dropped)``."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if math.isfinite(float(P.sum()) + float(Q.sum())):     # the common case, without (k, 3) row reductions
+            return P, Q, w, 0
     okP, okQ = np.isfinite(P).all(axis=1), np.isfinite(Q).all(axis=1)
     if okP.all() and okQ.all():
         return P, Q, w, 0

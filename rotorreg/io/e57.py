@@ -259,7 +259,7 @@ def write_moved(source_path, out_path, transform, *, scan=None, frame="world") -
     Returns
     -------
     dict
-        ``{"scan", "pose": {"rotation_wxyz", "translation"}}``.
+        ``{"scan", "points", "pose": {"rotation_wxyz", "translation"}}``.
     """
     from pye57 import libe57
     from pye57.utils import copy_node, get_node
@@ -274,6 +274,7 @@ def write_moved(source_path, out_path, transform, *, scan=None, frame="world") -
     e57 = _open(src_p)
     try:
         index = _pick(src_p, e57, scan)
+        points = int(e57.get_header(index).point_count)
         R0, t0 = _pose(e57.get_header(index))
         pose = Transform(R0, t0)
         new = transform.compose(pose) if frame == "world" else pose.compose(transform)
@@ -326,7 +327,8 @@ def write_moved(source_path, out_path, transform, *, scan=None, frame="world") -
         raise FileError(src_p, f"cannot copy the E57 file: {_one_line(exc)}") from exc
     finally:
         e57.close()
-    return {"scan": index, "pose": {"rotation_wxyz": new.quaternion.tolist(), "translation": new.translation.tolist()}}
+    return {"scan": index, "points": points,
+            "pose": {"rotation_wxyz": new.quaternion.tolist(), "translation": new.translation.tolist()}}
 
 
 def _moved_scan(node, dst, pose, libe57, copy_node, get_node):

@@ -130,15 +130,13 @@ class LasChunks:
     def xyz(self, rec) -> np.ndarray:
         """``(k, 3)`` float64 coordinates of a chunk of records: ``X·scale + offset``."""
         arr = rec.array if hasattr(rec, "array") else rec
-        return self.scale(arr["X"], arr["Y"], arr["Z"])
+        return self.scale(np.stack([arr["X"], arr["Y"], arr["Z"]], axis=1))
 
-    def scale(self, X, Y, Z) -> np.ndarray:
-        """``(k, 3)`` float64 ``X·scale + offset`` of the stored integers."""
+    def scale(self, ints) -> np.ndarray:
+        """``(k, 3)`` float64 ``X·scale + offset`` of ``(k, 3)`` stored integers."""
         h = self.header
-        out = np.empty((len(X), 3))
-        for j, col in enumerate((X, Y, Z)):
-            np.multiply(col, h.scales[j], out=out[:, j])
-            out[:, j] += h.offsets[j]
+        out = np.multiply(ints, np.asarray(h.scales, dtype=np.float64))
+        out += np.asarray(h.offsets, dtype=np.float64)
         return out
 
     def integers(self, size: int = CHUNK_POINTS):
@@ -173,7 +171,7 @@ class LasChunks:
     def chunks(self, size: int = CHUNK_POINTS):
         """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
         for ints in self.integers(size):
-            yield self.scale(ints[:, 0], ints[:, 1], ints[:, 2])
+            yield self.scale(ints)
 
     def close(self) -> None:
         try:
