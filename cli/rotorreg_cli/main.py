@@ -125,7 +125,7 @@ def estimation_options(fn):
 @click.option("--ignore-crs", is_flag=True,
               help="Align files that declare different coordinate reference systems (LAS/LAZ, E57) anyway.")
 @click.option("--stream/--no-stream", default=None,
-              help="Read the files in chunks, never both in memory (LAS/LAZ, binary PLY, NPY) "
+              help="Read the files in chunks, never holding either in memory (LAS/LAZ, NPY; not with --robust) "
                    "[default: automatic from 5,000,000 points].")
 @click.option("--scan", callback=_scan_option, metavar="N|S:T",
               help="E57: the scan to read (0-based), N for both files or S:T for source and target "
