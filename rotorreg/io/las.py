@@ -129,31 +129,39 @@ class LasChunks:
 
     def xyz(self, rec) -> np.ndarray:
         """``(k, 3)`` float64 coordinates of a chunk of records: ``X·scale + offset``."""
-        arr = rec.array if hasattr(rec, "array") else rec
-        return self.scale(np.stack([arr["X"], arr["Y"], arr["Z"]], axis=1))
+        return self.scale(self._xyz_view(rec.array if hasattr(rec, "array") else rec))
 
     def scale(self, ints) -> np.ndarray:
-        """``(k, 3)`` float64 ``X·scale + offset`` of ``(k, 3)`` stored integers."""
+        """``(k, 3)`` float64 ``X·scale + offset`` of ``(k, 3)`` stored integers (any row stride)."""
         h = self.header
-        out = np.multiply(ints, np.asarray(h.scales, dtype=np.float64))
-        out += np.asarray(h.offsets, dtype=np.float64)
+        out = ints.astype(np.float64)           # a contiguous copy: the arithmetic below runs flat
+        k = len(out)
+        if getattr(self, "_tiles", None) is None or len(self._tiles[0]) < 3 * k:
+            self._tiles = (np.tile(np.asarray(h.scales, np.float64), k), np.tile(np.asarray(h.offsets, np.float64), k))
+        flat = out.reshape(-1)
+        flat *= self._tiles[0][:3 * k]
+        flat += self._tiles[1][:3 * k]
         return out
 
+    @staticmethod
+    def _xyz_view(records: np.ndarray) -> np.ndarray:
+        """The ``X, Y, Z`` of point records as an ``(k, 3)`` int32 view: every point format starts with them."""
+        raw = records.view(np.uint8).reshape(len(records), records.dtype.itemsize)
+        return raw[:, :12].view("<i4")
+
     def integers(self, size: int = CHUNK_POINTS):
-        """Yield the stored ``X, Y, Z`` as ``(k, 3)`` int32 chunks in file order.
+        """Yield the stored ``X, Y, Z`` as ``(k, 3)`` int32 chunks (views, valid until the next) in file order.
 
         An uncompressed file is read straight into a reused record buffer (no decoding is needed, and
         nothing but the chunk is held); a LAZ file through laspy's decompressor.
         """
         if self.compressed:
             for rec in self.records(size):
-                a = rec.array
-                yield np.stack([a["X"], a["Y"], a["Z"]], axis=1)
+                yield self._xyz_view(rec.array)
             return
         h = self.header
         buf = np.empty(min(size, self.count), dtype=h.point_format.dtype())
         raw = buf.view(np.uint8)
-        out = np.empty((len(buf), 3), dtype=np.int32)
         with open(self.path, "rb") as fh:
             fh.seek(int(h.offset_to_point_data))
             done = 0
@@ -163,10 +171,8 @@ class LasChunks:
                 if got != k * buf.itemsize:
                     raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
                                                f"the data ends after {done + got // buf.itemsize}")
-                for j, c in enumerate("XYZ"):
-                    out[:k, j] = buf[c][:k]
                 done += k
-                yield out[:k]
+                yield self._xyz_view(buf[:k])
 
     def chunks(self, size: int = CHUNK_POINTS):
         """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
