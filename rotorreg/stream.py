@@ -289,6 +289,26 @@ def _gather(replay, index, size):
     return out
 
 
+_RBLOCK = 16384     # rows per BLAS product in the residual pass: one (N, 3) @ (3, 3) call is ~80× slower
+
+
+def _squared_residuals(P, Q, A, t):
+    """``|q − (p·A + t)|²`` and ``|q − p|²`` per pair, ``(k,)`` each, in cache-sized blocks."""
+    k = len(P)
+    after, before = np.empty(k), np.empty(k)
+    buf = np.empty((min(k, _RBLOCK), 3))
+    for s in range(0, k, _RBLOCK):
+        e = min(k, s + _RBLOCK)
+        d = buf[:e - s]
+        np.matmul(P[s:e], A, out=d)
+        d += t
+        np.subtract(Q[s:e], d, out=d)
+        np.einsum("ij,ij->i", d, d, out=after[s:e])
+        np.subtract(Q[s:e], P[s:e], out=d)
+        np.einsum("ij,ij->i", d, d, out=before[s:e])
+    return after, before
+
+
 class StreamFit:
     """What :func:`fit_streamed` found: ``transform`` (T_target_source), ``data`` (the JSON fields the
     in-memory path's ``Registration.to_dict`` has), ``sample`` (subsampled pairs ``(P, Q)``),
@@ -410,12 +430,7 @@ def _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_deg
         P, Q, wc, _ = _clean(P, Q, wc, start, source, target, True)
         if not len(P):
             continue
-        d1 = P @ A
-        d1 += t
-        np.subtract(Q, d1, out=d1)
-        d0 = Q - P
-        rb = np.einsum("ij,ij->i", d0, d0)
-        ra = np.einsum("ij,ij->i", d1, d1)
+        ra, rb = _squared_residuals(P, Q, A, t)
         if wc is None:
             ss_before += float(rb.sum())
             ss_after += float(ra.sum())

@@ -234,6 +234,15 @@ def _corners(mins, maxs) -> np.ndarray:
     return np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)])
 
 
+def _moved(xyz, A, t, block: int = 16384):
+    """``xyz·A + t`` for ``(k, 3)`` rows, in cache-sized BLAS products (one long one is many times slower)."""
+    out = np.empty_like(xyz)
+    for s in range(0, len(xyz), block):
+        np.matmul(xyz[s:s + block], A, out=out[s:s + block])
+    out += t
+    return out
+
+
 def _quantise(path, xyz, scales, offsets, out_arr, first_index):
     """Store ``xyz`` (k, 3) as the int32 ``X, Y, Z`` of ``out_arr``, refusing coordinates that overflow."""
     for j, c in enumerate("XYZ"):
@@ -375,8 +384,7 @@ def write_moved(source_path, out_path, transform, *, chunk: int = CHUNK_POINTS) 
         try:
             done = 0
             for rec in src.records(chunk):
-                xyz = src.xyz(rec) @ A
-                xyz += t
+                xyz = _moved(src.xyz(rec), A, t)
                 _quantise(src_p, xyz, scales, offsets, rec.array, done)
                 if normals is not None:
                     _rotate_normals(rec, normals, R)
