@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -117,18 +116,35 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def _run(args) -> tuple[float, float]:
-    """Wall seconds and peak RSS (MiB) of a child process."""
+# The children are started by a small runner process, itself started first: a child forked straight
+# from this (large) process would report this process's resident pages as its own peak RSS.
+_RUNNER = r"""
+import json, os, subprocess, sys, time
+for line in sys.stdin:
+    args = json.loads(line)
     t0 = time.perf_counter()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = proc.stderr.read().decode()
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
-    err = proc.stderr.read().decode()
-    proc.stderr.close()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode:
-        raise SystemExit(f"{' '.join(args)} failed ({proc.returncode}): {err}")
-    return wall, usage.ru_maxrss / 1024
+    print(json.dumps({"wall": wall, "rss": usage.ru_maxrss / 1024, "rc": os.waitstatus_to_exitcode(status),
+                      "err": err}), flush=True)
+"""
+_runner = None
+
+
+def _run(args) -> tuple[float, float]:
+    """Wall seconds and peak RSS (MiB) of a child process."""
+    global _runner
+    if _runner is None:
+        _runner = subprocess.Popen([sys.executable, "-c", _RUNNER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                   text=True)
+    _runner.stdin.write(json.dumps([str(a) for a in args]) + "\n")
+    _runner.stdin.flush()
+    out = json.loads(_runner.stdout.readline())
+    if out["rc"]:
+        raise SystemExit(f"{' '.join(map(str, args))} failed ({out['rc']}): {out['err']}")
+    return out["wall"], out["rss"]
 
 
 def main(argv=None) -> int:
@@ -142,6 +158,7 @@ def main(argv=None) -> int:
     from rotorreg.io import las
     from rotorreg.transform import Transform
 
+    _run([sys.executable, "-c", "pass"])       # start the runner while this process is small
     folder = a.dir or Path(tempfile.mkdtemp(prefix="rotorreg-survey-bench-"))
     folder.mkdir(parents=True, exist_ok=True)
     src, tgt = folder / "source.laz", folder / "target.laz"
