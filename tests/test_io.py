@@ -691,11 +691,11 @@ def test_missing_file_and_directory(tmp_path):
 
 
 def test_unsupported_suffix_lists_supported(tmp_path):
-    path = tmp_path / "scan.e57"
+    path = tmp_path / "scan.rcp"
     path.write_bytes(b"abc")
     with pytest.raises(FileError) as e:
         rio.load(path)
-    assert_file_error(e, path, "'.e57'", *rio.SUPPORTED_SUFFIXES)
+    assert_file_error(e, path, "'.rcp'", *rio.SUPPORTED_SUFFIXES)
 
 
 @pytest.mark.parametrize("suffix", rio.SUPPORTED_SUFFIXES)
@@ -955,8 +955,8 @@ def test_pcd_written_is_read_by_pypcd4(tmp_path):
 
 def test_save_refusals(tmp_path):
     with pytest.raises(FileError) as e:
-        rio.save(tmp_path / "a.e57", PTS)
-    assert_file_error(e, tmp_path / "a.e57", ".ply")
+        rio.save(tmp_path / "a.rcp", PTS)
+    assert_file_error(e, tmp_path / "a.rcp", ".ply")
     with pytest.raises(FileError) as e:
         rio.save(tmp_path / "a.stl", PTS)
     assert_file_error(e, tmp_path / "a.stl", "triangles only")

@@ -530,3 +530,11 @@ def test_e57_bad_input(tmp_path):
     assert r.returncode == 1 and "rigid" in r.stderr and not (tmp_path / "o.e57").exists()
     with pytest.raises(FileError, match="no scans"):
         rio.load(tmp_path / "empty.e57")
+
+
+def test_points_to_e57_keep_nan_points(tmp_path):
+    P = terrain(100) * 1e-3
+    P[7] = [np.nan, 1.0, np.inf]
+    rio.save(tmp_path / "p.e57", P)
+    back = rio.load(tmp_path / "p.e57").points
+    assert np.isnan(back[7]).all() and np.array_equal(np.delete(back, 7, 0), np.delete(P, 7, 0))

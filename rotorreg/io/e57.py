@@ -358,10 +358,16 @@ def _moved_scan(node, dst, pose, libe57, copy_node, get_node):
 
 
 def save_e57(tmp: Path, points: np.ndarray, faces, binary: bool) -> None:
-    """Write points as a one-scan E57 (``cartesianX/Y/Z`` as double-precision floats, identity pose)."""
+    """Write points as a one-scan E57 (``cartesianX/Y/Z`` as double-precision floats, identity pose).
+
+    A point with NaN or Inf coordinates is kept, as ``cartesianInvalidState`` 2 (no coordinates) with
+    zeros stored: it reads back as NaN.
+    """
     from pye57 import libe57
 
-    pts = np.ascontiguousarray(points, dtype=np.float64)
+    pts = np.array(points, dtype=np.float64)
+    invalid = ~np.isfinite(pts).all(axis=1)
+    pts[invalid] = 0.0
     try:
         os.unlink(tmp)
     except FileNotFoundError:
@@ -375,17 +381,20 @@ def save_e57(tmp: Path, points: np.ndarray, faces, binary: bool) -> None:
         scan.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid4()))
         scan.set("name", libe57.StringNode(imf, "rotorreg"))
         proto = libe57.StructureNode(imf)
-        lo, hi = np.nanmin(pts, axis=0), np.nanmax(pts, axis=0)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
         for j, c in enumerate("XYZ"):
             proto.set(f"cartesian{c}", libe57.FloatNode(imf, float(lo[j]), libe57.FloatPrecision.E57_DOUBLE,
                                                          float(lo[j]), float(hi[j])))
+        proto.set("cartesianInvalidState", libe57.IntegerNode(imf, 0, 0, 2))
         cv = libe57.CompressedVectorNode(imf, proto, libe57.VectorNode(imf, True))
         scan.set("points", cv)
         e57.data3d.append(scan)
         cols = [np.ascontiguousarray(pts[:, j]) for j in range(3)]
+        state = np.where(invalid, 2, 0).astype(np.int8)
         bufs = libe57.VectorSourceDestBuffer()
         for j, c in enumerate("XYZ"):
             bufs.append(libe57.SourceDestBuffer(imf, f"cartesian{c}", cols[j], len(pts), True, True))
+        bufs.append(libe57.SourceDestBuffer(imf, "cartesianInvalidState", state, len(pts), True, True))
         writer = cv.writer(bufs)
         writer.write(len(pts))
         writer.close()
