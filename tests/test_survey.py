@@ -260,6 +260,19 @@ def test_different_crs_is_refused_unless_ignore_crs(tmp_path):
     assert json.loads((tmp_path / "T.json").read_text())["target"]["crs"]["epsg"] == 26911
 
 
+def test_batch_takes_survey_pairs(tmp_path):
+    s, t_path, R, t, src, tgt = _pair(tmp_path, n=400, compress=True)
+    write_las(tmp_path / "other.las", las_xyz(tgt), wkt=WKT_OTHER)
+    (tmp_path / "m.csv").write_text(f"id,source,target,aligned\nok,{s.name},{t_path.name},al.laz\n"
+                                    f"crs,{s.name},other.las,\n")
+    r = run("batch", tmp_path / "m.csv", "-o", tmp_path / "r.jsonl", "-j", "1", ok=False)
+    assert r.returncode == 1
+    records = {d["id"]: d for d in map(json.loads, (tmp_path / "r.jsonl").read_text().splitlines())}
+    assert records["ok"]["target"]["crs"]["epsg"] == 26910 and (tmp_path / "al.laz").exists()
+    assert "EPSG:26911" in json.dumps(records["crs"])
+    run("batch", tmp_path / "m.csv", "-o", tmp_path / "r2.jsonl", "-j", "1", "--ignore-crs")
+
+
 def test_apply_writes_the_source_moved(tmp_path):
     s, t_path, R, t, src, tgt = _pair(tmp_path, n=800, compress=False)
     T = Transform(R, t)

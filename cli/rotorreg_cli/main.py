@@ -87,9 +87,12 @@ ESTIMATION_OPTIONS = [
     (("--inlier-threshold",), dict(type=click.FloatRange(min=0, min_open=True), callback=_finite,
                                    help="Residual above which a pair is an outlier, in the data's units "
                                         "(default: estimated).")),
+    (("--ignore-crs",), dict(is_flag=True, help="Align files that declare different coordinate reference "
+                                                "systems (LAS/LAZ, E57) anyway.")),
 ]
 #: The keyword names of those options, as rotorreg.align_files takes them.
-ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold")
+ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold",
+                   "ignore_crs")
 
 
 def estimation_options(fn):
@@ -122,8 +125,6 @@ def estimation_options(fn):
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
-@click.option("--ignore-crs", is_flag=True,
-              help="Align files that declare different coordinate reference systems (LAS/LAZ, E57) anyway.")
 @click.option("--stream/--no-stream", default=None,
               help="Read the files in chunks, never holding either in memory (LAS/LAZ, NPY; not with --robust) "
                    "[default: automatic from 5,000,000 points].")
@@ -133,7 +134,7 @@ def estimation_options(fn):
 @click.option("--e57-frame", type=click.Choice(["world", "scan"]), default="world", show_default=True,
               help="E57: points with the scan's pose applied (world) or in the scan's own frame.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
-          correspondences, weights, inliers_out, ignore_crs, stream, scan, e57_frame, **estimation):
+          correspondences, weights, inliers_out, stream, scan, e57_frame, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -156,7 +157,6 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, reru
         **estimation,
         rerun_up=rerun_up,
         rerun_max_points=rerun_max_points,
-        ignore_crs=ignore_crs,
         stream=stream,
         scan=scan,
         e57_frame=e57_frame,
