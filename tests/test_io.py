@@ -256,7 +256,7 @@ def ref_glb(path: Path):
 def test_import_is_cheap():
     code = (
         "import sys, rotorreg.io\n"
-        "heavy = [m for m in ('trimesh', 'plyfile', 'pypcd4', 'open3d', 'pydantic') if m in sys.modules]\n"
+        "heavy = [m for m in ('trimesh', 'plyfile', 'pypcd4', 'open3d', 'pydantic', 'laspy', 'pye57') if m in sys.modules]\n"
         "print(','.join(heavy))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -266,7 +266,7 @@ def test_import_is_cheap():
 def test_supported_suffixes():
     assert set(rio.SUPPORTED_SUFFIXES) == {
         ".ply", ".obj", ".off", ".stl", ".glb", ".gltf", ".pcd", ".xyz", ".xyzn", ".xyzrgb",
-        ".pts", ".txt", ".csv", ".npy", ".tum",
+        ".pts", ".txt", ".csv", ".npy", ".tum", ".las", ".laz", ".e57",
     }  # fmt: skip
     assert all(s == s.lower() and s.startswith(".") for s in rio.SUPPORTED_SUFFIXES)
     assert set(rio.SAVE_SUFFIXES) <= set(rio.SUPPORTED_SUFFIXES)
@@ -691,11 +691,11 @@ def test_missing_file_and_directory(tmp_path):
 
 
 def test_unsupported_suffix_lists_supported(tmp_path):
-    path = tmp_path / "scan.e57"
+    path = tmp_path / "scan.rcp"
     path.write_bytes(b"abc")
     with pytest.raises(FileError) as e:
         rio.load(path)
-    assert_file_error(e, path, "'.e57'", *rio.SUPPORTED_SUFFIXES)
+    assert_file_error(e, path, "'.rcp'", *rio.SUPPORTED_SUFFIXES)
 
 
 @pytest.mark.parametrize("suffix", rio.SUPPORTED_SUFFIXES)
@@ -956,8 +956,8 @@ def test_pcd_written_is_read_by_pypcd4(tmp_path):
 
 def test_save_refusals(tmp_path):
     with pytest.raises(FileError) as e:
-        rio.save(tmp_path / "a.e57", PTS)
-    assert_file_error(e, tmp_path / "a.e57", ".ply")
+        rio.save(tmp_path / "a.rcp", PTS)
+    assert_file_error(e, tmp_path / "a.rcp", ".ply")
     with pytest.raises(FileError) as e:
         rio.save(tmp_path / "a.stl", PTS)
     assert_file_error(e, tmp_path / "a.stl", "triangles only")

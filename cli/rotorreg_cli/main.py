@@ -69,6 +69,17 @@ def _finite(ctx, param, value):
     return value
 
 
+def _scan_option(ctx, param, value):
+    """``--scan N`` (both files) or ``--scan S:T`` (source, target; an empty side is the file's only scan)."""
+    if value is None:
+        return None
+    parts = value.split(":")
+    if len(parts) > 2 or not all(p.strip().isdigit() or p.strip() == "" for p in parts) or value.strip() in ("", ":"):
+        raise click.BadParameter(f"expected N or S:T with non-negative integers, got {value!r}")
+    numbers = tuple(int(p) if p.strip() else None for p in parts)
+    return numbers[0] if len(numbers) == 1 else numbers
+
+
 def _choices(table) -> str:
     return "; ".join(f"{name}: {entry.summary}" for name, entry in table.items())
 
@@ -98,10 +109,12 @@ ESTIMATION_OPTIONS = [
                            help="Trajectories: seconds added to the source's timestamps before association.")),
     (("--precision",), dict(type=click.Choice(["float32", "float64"]),
                             help="Coordinate type of --aligned [default: the source's].")),
+    (("--ignore-crs",), dict(is_flag=True, help="Align files that declare different coordinate reference "
+                                                "systems (LAS/LAZ, E57) anyway.")),
 ]
 #: The keyword names of those options, as rotorreg.align_files takes them.
 ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold",
-                   "file_format", "t_max_diff", "t_offset", "precision")
+                   "file_format", "t_max_diff", "t_offset", "precision", "ignore_crs")
 
 
 def estimation_options(fn):
@@ -134,8 +147,16 @@ def estimation_options(fn):
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
+@click.option("--stream/--no-stream", default=None,
+              help="Read the files in chunks, never holding either in memory (LAS/LAZ, NPY; not with --robust) "
+                   "[default: automatic from 5,000,000 points].")
+@click.option("--scan", callback=_scan_option, metavar="N|S:T",
+              help="E57: the scan to read (0-based), N for both files or S:T for source and target "
+                   "(either side may be empty) [default: the only one].")
+@click.option("--e57-frame", type=click.Choice(["world", "scan"]), default="world", show_default=True,
+              help="E57: points with the scan's pose applied (world) or in the scan's own frame.")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
-          correspondences, weights, inliers_out, **estimation):
+          correspondences, weights, inliers_out, stream, scan, e57_frame, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -159,6 +180,9 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, reru
         **estimation,
         rerun_up=rerun_up,
         rerun_max_points=rerun_max_points,
+        stream=stream,
+        scan=scan,
+        e57_frame=e57_frame,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)

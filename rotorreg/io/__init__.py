@@ -86,7 +86,7 @@ from ..errors import FileError, InputError, RotorregError, UsageError
 from ..files import atomic_output
 from ..files import check_readable as _check_readable
 from ..files import one_line as _one_line
-from . import mesh, obj, pcd, ply, text, trajectory
+from . import e57, las, mesh, obj, pcd, ply, text, trajectory
 from ._common import Move, _check_faces, _check_points
 from .pairs import load_correspondences, load_weights
 
@@ -101,6 +101,8 @@ __all__ = [
     "write_moved",
     "load_correspondences",
     "load_weights",
+    "moved_writer",
+    "read_crs",
 ]
 
 
@@ -128,6 +130,9 @@ class Geometry:
         ``"euroc"``), or the ``--format`` given.
     trajectory : Trajectory or None
         For a trajectory file, its timestamps and orientations (``points`` are its positions).
+    selection : dict or None
+        Which part of a multi-scan file was read (E57: ``{"scan": index, "frame": "world" | "scan"}``),
+        passed on to the file's moved writer and CRS reader; ``None`` for other formats.
 
     Notes
     -----
@@ -139,6 +144,7 @@ class Geometry:
     path: str
     format: str
     trajectory: trajectory.Trajectory | None = None
+    selection: dict | None = None
 
     def __post_init__(self):
         pts = np.ascontiguousarray(self.points, dtype=np.float64)
@@ -177,11 +183,19 @@ def _merge(modules, table: str) -> dict:
 
 
 # two module orders: they keep SUPPORTED_SUFFIXES and SAVE_SUFFIXES in their former order (error messages list them)
-_LOADERS = _merge((ply, obj, mesh, pcd, text, trajectory), "LOADERS")
-_SAVERS = _merge((ply, text, obj, mesh, pcd, trajectory), "SAVERS")
+_LOADERS = _merge((ply, obj, mesh, pcd, text, trajectory, las, e57), "LOADERS")
+_SAVERS = _merge((ply, text, obj, mesh, pcd, trajectory, las, e57), "SAVERS")
 # "write the source moved", by format name: mover(source path, temporary output path, Move) writes the
 # source file with its coordinates moved and directions rotated, every other attribute and element kept
 _MOVERS = _merge((ply, obj, mesh, pcd, text, trajectory), "MOVERS")
+#: Survey formats write their moved copy themselves, streamed, into any suffix of their family:
+#: format -> (writer(source path, output path, transform, **selection) -> {"points": n, ...}, suffixes).
+_FAMILY_MOVERS = {"las": (las.write_moved, (".las", ".laz")), "laz": (las.write_moved, (".las", ".laz")),
+                  "e57": (e57.write_moved, (".e57",))}
+#: Source format -> the function reading the CRS a file declares (``None`` when it declares none).
+_CRS_READERS = {"las": las.read_crs, "laz": las.read_crs, "e57": e57.read_crs}
+#: Loaders that take the ``scan`` and ``frame`` keywords (files holding several scans).
+_SCAN_LOADERS = (e57.load_e57,)
 _FORMAT_LOADERS = {**{s[1:]: f for s, f in _LOADERS.items() if s}, "text": _LOADERS[""]}
 for _module in (text, trajectory):
     _FORMAT_LOADERS.update(_module.FORMAT_LOADERS)
@@ -193,7 +207,7 @@ FORMATS: tuple[str, ...] = tuple(sorted(_FORMAT_LOADERS))
 SUPPORTED_SUFFIXES: tuple[str, ...] = tuple(s for s in _LOADERS if s)
 
 
-def load(path, format: str | None = None) -> Geometry:
+def load(path, format: str | None = None, *, scan: int | None = None, e57_frame: str = "world") -> Geometry:
     """Load the points (and triangles, for a mesh) of a file, in file order.
 
     Parameters
@@ -204,6 +218,9 @@ def load(path, format: str | None = None) -> Geometry:
     format : str, optional
         One of :data:`FORMATS`: read the file as that format whatever its suffix (``"xyz"``: the
         first three columns of a text table; ``"tum"``, ``"kitti"``, ``"euroc"``: a trajectory).
+    scan, e57_frame : optional
+        For an E57 file: the scan to read (default: the only one) and ``"world"`` (its pose applied)
+        or ``"scan"`` (its own frame); see :mod:`rotorreg.io.e57`. Other formats ignore them.
 
     Returns
     -------
@@ -241,8 +258,9 @@ def load(path, format: str | None = None) -> Geometry:
             f"{' '.join(SUPPORTED_SUFFIXES)}, no suffix, or --format",
         )
     p = _check_readable(p)
+    selection = {"scan": scan, "frame": e57_frame} if loader in _SCAN_LOADERS else None
     try:
-        points, faces, *extra = loader(p)
+        points, faces, *extra = loader(p, **selection) if selection else loader(p)
     except RotorregError:
         raise
     except Exception as exc:  # a library's own error: wrap it, never let it leak
@@ -253,7 +271,7 @@ def load(path, format: str | None = None) -> Geometry:
     faces = None if faces is None else _check_faces(faces, len(points), path=p)
     traj = extra[0] if extra else None
     return Geometry(points=points, faces=faces, path=str(path), format=traj.format if traj else fmt,
-                    trajectory=traj)
+                    trajectory=traj, selection=selection)
 
 
 #: Suffixes :func:`save` writes (lower case, with the dot).
@@ -338,8 +356,19 @@ def write_moved(tmp, geometry: Geometry, matrix, output_suffix: str, *, precisio
     str or None
         A one-line note when the output is a conversion that keeps less than the source held.
     """
-    m = Move(matrix, precision)
     src = Path(geometry.path)
+    family = moved_writer(geometry.format, "x" + output_suffix)
+    if family is not None:      # a survey file: written moved by its own streamed writer
+        from ..transform import Transform
+
+        try:
+            family(src, tmp, Transform.from_matrix(matrix), **(getattr(geometry, "selection", None) or {}))
+        except RotorregError:
+            raise
+        except Exception as exc:
+            raise FileError(src, f"cannot write it moved: {_one_line(exc)}") from exc
+        return None
+    m = Move(matrix, precision)
     same = output_suffix == src.suffix.lower() or (
         geometry.trajectory is not None and output_suffix in (".txt", ".csv", ".tum", ""))
     mover = _MOVERS.get(geometry.format)
@@ -360,3 +389,19 @@ def write_moved(tmp, geometry: Geometry, matrix, output_suffix: str, *, precisio
     own = src.suffix or "the same format"
     return (f"{src.suffix or 'the source'} written as {output_suffix}: only coordinates"
             f"{' and triangles' if geometry.faces is not None else ''} are kept (write {own} to keep every attribute)")
+
+
+def moved_writer(source_format: str, out_path):
+    """The survey format's own writer of a moved copy (``f(source_path, out_path, transform, **selection)``)
+    when ``out_path`` is of the source's family (LAS/LAZ, E57), else ``None``."""
+    entry = _FAMILY_MOVERS.get(source_format)
+    if entry is None or Path(os.fspath(out_path)).suffix.lower() not in entry[1]:
+        return None
+    return entry[0]
+
+
+def read_crs(geometry) -> dict | None:
+    """The coordinate reference system a loaded file declares (see :func:`rotorreg.io.las.crs_info`), or
+    ``None`` for a format without CRS records or a file that declares none."""
+    reader = _CRS_READERS.get(geometry.format)
+    return None if reader is None else reader(Path(geometry.path), **(getattr(geometry, "selection", None) or {}))
