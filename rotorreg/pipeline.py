@@ -18,6 +18,7 @@ from .errors import DegenerateError, FileError, InputError, NonFiniteError, Usag
 from .files import STDOUT, OutputGroup, check_output, same_file
 from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, register
 from .transform import Transform
+from .trust import CERTIFIED_BELOW
 
 
 @dataclass
@@ -126,6 +127,16 @@ def nonfinite_error(src, tgt, P, Q, info) -> InputError:
     return InputError("NaN or Inf among the paired points")
 
 
+def trust_warnings(res: Registration, method: str) -> list:
+    """Warnings from the optimality certificate (docs/uncertainty.md): empty when the rotation is certified."""
+    if res.certified:
+        return []
+    hint = (" (the paper's Algorithm 1 fails on the rotations with q_w - q_x + q_y - q_z = 0; "
+            "use --method rotor)") if method == "paper" else ""
+    return [f"NOT CERTIFIED: the returned rotation is not the least-squares optimum (optimality gap "
+            f"{res.optimality_gap:.3g} > {CERTIFIED_BELOW:g}){hint}"]
+
+
 def _write_matrix(path, matrix) -> None:
     with open(path, "w", encoding="ascii") as fh:
         for row in np.asarray(matrix):
@@ -178,6 +189,8 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     elif res.degeneracy < ILL_CONDITIONED_BELOW:
         warnings.append(f"the rotation is ill-determined (g_H = {res.degeneracy:.3g} < {ILL_CONDITIONED_BELOW:g}): "
                         "nearly collinear or symmetric points; expect an error of about 2e-16/g_H rad or more")
+
+    warnings += trust_warnings(res, method)
 
     T = res.inverse() if invert else res
     data = res.to_dict()

@@ -347,6 +347,14 @@ def _median(r: np.ndarray) -> float:
     return float(part[k]) if n % 2 else float(0.5 * (part[k - 1] + part[k]))
 
 
+def _plain_rms(r: np.ndarray) -> float:
+    """Unweighted root mean square of the 1-D distances ``r``, scaled against overflow."""
+    top = float(r.max())
+    e = math.frexp(top)[1] if top > 0 else 0
+    rs = np.ldexp(r, -e)
+    return float(np.ldexp(math.sqrt(float(np.dot(rs, rs)) / r.size), e))
+
+
 def _squared_distances(P, Q, A, t) -> np.ndarray:
     """``|Q_j + P_j·A − t|²`` for ``(..., N, 3)`` rows (``A = −s·Rᵀ`` gives the residuals of ``T``).
 
@@ -499,8 +507,9 @@ class Registration(Transform):
 
     @classmethod
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
-              centroid_source, centroid_target, source, target, weights):
+              centroid_source, centroid_target, source, target, weights, moments=None, has_scale=False):
         self = object.__new__(cls)
+        self._moments, self._has_scale, self._trust = moments, has_scale, None
         self.rotation = rotation
         self.translation = translation
         self.scale = scale
@@ -564,24 +573,98 @@ class Registration(Transform):
     def rmse_before(self):
         return self._rms(self._distances(-np.eye(3), np.zeros(3)))
 
+    # --- trust: the optimality certificate and the uncertainty (rotorreg.trust, docs/uncertainty.md) ---
+
+    def _assessment(self) -> dict:
+        if self._trust is None:
+            from .trust import assess
+
+            m, w = self._moments, self._weights
+            n_used = self.n if w is None else (w > 0).sum(axis=-1)
+            kw = dict(quaternion=self.quaternion, rotation=self.rotation, scale=self.scale,
+                      centroid_source=self.centroid_source, has_scale=self._has_scale)
+            args = (m.b, m.spp, m.sqq, m.total, n_used, m.exp_p, m.exp_q)
+            t = assess(*args, **kw)
+            if not np.all(t["rss_from_moments"]):      # near noise-free: Σ w r² from the residuals
+                r = np.ldexp(self.residuals, -np.asarray(m.exp_q)[..., None])
+                rss = (r * r).sum(axis=-1) if w is None else (w * r * r).sum(axis=-1)
+                t = assess(*args, **kw, rss=rss)
+            self._trust = t
+        return self._trust
+
+    def _scalar(self, v):
+        return v.item() if np.ndim(v) == 0 else v
+
+    @property
+    def optimality_gap(self):
+        """``(μ1 − λ(q)) / (μ1 − μ4)`` of Horn's matrix: 0 when the rotation is globally optimal (rotorreg.trust)."""
+        return self._scalar(self._assessment()["gap"])
+
+    @property
+    def certified(self):
+        """True where ``λ(q)·I − N`` is positive semidefinite up to rounding: the rotation is the optimum."""
+        return self._scalar(self._assessment()["certified"])
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(..., 6, 6) first-order covariance of ``(δθ, t)``: ``δθ`` the small-angle rotation error in the
+        target frame (``R_true = exp([δθ]×) R``, radians), ``t`` the translation (data units); isotropic noise
+        estimated from the residuals (docs/uncertainty.md). NaN without residual degrees of freedom."""
+        return self._assessment()["covariance"]
+
+    @property
+    def noise_sigma(self):
+        """The estimated noise standard deviation of a pair of average weight: ``√(Σ w r² / ((3n − 6)·w̄))``
+        (``3n − 7`` with scale; ``w̄`` the mean of the ``n`` non-zero weights, 1 without weights)."""
+        t = self._assessment()
+        w = self._weights
+        mean_w = 1.0 if w is None else np.asarray(self._moments.total) / (w > 0).sum(axis=-1)
+        return self._scalar(np.sqrt(t["sigma2"] / mean_w))
+
+    def uncertainty(self) -> dict | None:
+        """The JSON-ready uncertainty of a single problem: ``covariance`` (6×6), ``rotation_deg`` and
+        ``translation`` 1-σ summaries, ``noise_sigma`` and the convention; None without degrees of freedom
+        or when the rotation is not certified."""
+        from .trust import COVARIANCE_CONVENTION, summarise
+
+        if not self.certified:
+            return None                 # the covariance describes the optimum, which this is not
+        cov = self.covariance
+        out = summarise(cov)
+        if out is None:
+            return None
+        return {"covariance": cov.tolist(), **out, "noise_sigma": float(self.noise_sigma),
+                "convention": COVARIANCE_CONVENTION}
+
     def to_dict(self) -> dict:
         """:meth:`Transform.to_dict` plus centroids, metrics and diagnostics (single problems)."""
         d = super().to_dict()
         r = self.residuals
         d["centroid_source"] = np.asarray(self.centroid_source).tolist()
         d["centroid_target"] = np.asarray(self.centroid_target).tolist()
+        weighted = self._weights is not None
+        kind = "weighted" if weighted else "unweighted"
         d["metrics"] = {
             "n": int(self.n),
             "rmse_before": self.rmse_before,
             "rmse": self.rmse,
             "max": float(r.max()),
             "median": _median(r),
+            "weighted": weighted,
+            "weighting": {"rmse": kind, "rmse_before": kind, "max": "unweighted", "median": "unweighted"},
         }
+        if weighted:
+            d["metrics"]["weights"] = "robust" if self.robust is not None else "pairs"
+            d["metrics"]["rmse_unweighted"] = _plain_rms(r)
+            d["metrics"]["rmse_before_unweighted"] = _plain_rms(self._distances(-np.eye(3), np.zeros(3)))
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),
             "well_determined": bool(self.well_determined),
             "iterations": int(self.iterations),
+            "optimality_gap": float(self.optimality_gap),
+            "certified": bool(self.certified),
         }
+        d["uncertainty"] = self.uncertainty()
         d["method"] = self.method
         if self.robust is not None:
             d["robust"] = dict(self.robust)
@@ -681,5 +764,5 @@ def _register_arrays(P, Q, w, scale, method) -> Registration:
     return Registration._make(
         R, t, s, _quaternion_array(q, single),
         degeneracy=gap, iterations=iterations, method=method,
-        centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w,
+        centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w, moments=m, has_scale=scale,
     )

@@ -5,12 +5,24 @@ from __future__ import annotations
 import math
 
 
+def _rmse_line(m) -> str:
+    """rmse before/after, saying which are weighted (README: Metrics)."""
+    w = m.get("weighting", {})
+    label = "weighted" if m.get("weighted") else "unweighted"
+    line = f"  rmse         {label}: before {m['rmse_before']:.6g}  after {m['rmse']:.6g}"
+    if m.get("weighted"):
+        line += (f"  ({m.get('weights', 'pair')} weights; unweighted: before {m['rmse_before_unweighted']:.6g}"
+                 f"  after {m['rmse_unweighted']:.6g})")
+    return line + (f"\n  residuals    {w.get('max', 'unweighted')}: max {m['max']:.6g}, median {m['median']:.6g}")
+
+
 def format_summary(report) -> str:
     """The human summary printed by ``rotorreg align``."""
     d = report.data
     T = report.transform
     axis, angle = T.axis_angle
     m = d["metrics"]
+    diag = d["diagnostics"]
     lines = [
         f"rotorreg {d['rotorreg_version']}: {d['method']} method, {m['n']} pairs"
         + (f" ({m['dropped']} dropped)" if m.get("dropped") else ""),
@@ -21,18 +33,28 @@ def format_summary(report) -> str:
     ]
     if d["scale"] != 1.0 or report.result.scale != 1.0:
         lines.append(f"  scale        {d['scale']:.12g}")
-    lines += [
-        f"  rmse         before {m['rmse_before']:.6g}  after {m['rmse']:.6g}  (max {m['max']:.6g}, "
-        f"median {m['median']:.6g})",
-        f"  degeneracy   g_H = {d['diagnostics']['degeneracy']:.4g} "
-        + ("(well determined)" if d["diagnostics"]["well_determined"] else "(ILL-DETERMINED)"),
-    ]
+    lines.append(_rmse_line(m))
+    verdict = "(well determined)" if diag["well_determined"] else "(ILL-DETERMINED)"
+    if not diag.get("certified", True):
+        verdict = "(the data determine the rotation; the returned one is NOT it: see certificate)"
+    lines.append(f"  degeneracy   g_H = {diag['degeneracy']:.4g} {verdict}")
+    if "certified" in diag:
+        lines.append("  certificate  " + (f"globally optimal (gap {diag['optimality_gap']:.2g})" if diag["certified"]
+                                          else f"NOT OPTIMAL (gap {diag['optimality_gap']:.3g}): do not use"))
+    u = d.get("uncertainty")
+    if u:
+        lines.append(f"  uncertainty  1-sigma rotation {u['rotation_deg']['worst']:.3g} deg (worst axis), "
+                     f"translation {u['translation']['worst']:.3g} (worst direction); noise sigma "
+                     f"{u['noise_sigma']:.3g}")
     for w in report.warnings:
         lines.append(f"  warning      {w}")
     rob = d.get("robust")
     if rob:
+        frac = rob.get("inlier_fraction", rob["inliers"] / max(m["n"], 1))
         lines.append(f"  robust       {rob['kernel']}: {rob['inliers']} of {m['n']} pairs are inliers "
-                     f"(threshold {rob['threshold']:.6g}, {rob['iterations']} iterations)")
+                     f"({100 * frac:.1f}%, threshold {rob['threshold']:.6g}"
+                     + (" given" if rob.get("threshold_given") else " estimated")
+                     + f", {rob['iterations']} iterations)")
     if report.written:
         lines.append("  wrote        " + ", ".join(report.written))
     return "\n".join(lines)

@@ -1,0 +1,242 @@
+"""Knowing when to trust the answer: the optimality certificate, the first-order uncertainty (checked by a
+seeded Monte Carlo), and the weighted/unweighted labels of the metrics.
+
+Oracles: ``numpy.linalg.eigvalsh`` of the quaternion-product Horn matrix (tests/oracles.py), the closed-form
+Hessian ``tr(C)·I − sym(C)`` of the least-squares cost (docs/uncertainty.md), and the spread of the errors
+over seeded noisy trials.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import oracles as O
+import pytest
+
+import rotorreg
+from rotorreg import io
+from rotorreg.trust import CERTIFIED_BELOW, assess
+
+EXE = str(Path(sys.executable).with_name("rotorreg"))
+CHI2_6_95 = 12.591587243743977        # 95% quantile of chi-square with 6 degrees of freedom
+
+
+def _noisy(rng, n=200, sigma=0.01, spread=(1.0, 1.0, 1.0)):
+    P = rng.normal(size=(n, 3)) * spread
+    q = O.random_quaternions(rng, 1)[0]
+    R = O.quat_to_matrix(q)
+    t = rng.normal(size=3)
+    Q = P @ R.T + t + sigma * rng.normal(size=(n, 3))
+    return P, Q, R, t
+
+
+# --- the certificate ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", rotorreg.METHODS)
+def test_every_method_is_certified_on_ordinary_data(method):
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        P, Q, _, _ = _noisy(rng, n=50, sigma=0.05)
+        res = rotorreg.register(P, Q, method=method)
+        assert res.certified is True and 0.0 <= res.optimality_gap <= CERTIFIED_BELOW
+        d = res.to_dict()["diagnostics"]
+        assert d["certified"] is True and d["optimality_gap"] == res.optimality_gap
+
+
+def test_the_gap_of_a_wrong_quaternion_is_measured_against_an_eigvalsh_oracle():
+    rng = np.random.default_rng(2)
+    P, Q, _, _ = _noisy(rng, n=30, sigma=0.1)
+    res = rotorreg.register(P, Q)
+    Pc, Qc = P - P.mean(0), Q - Q.mean(0)
+    N = O.horn_matrix_oracle(Pc, Qc)
+    mu = np.linalg.eigvalsh(N)
+    m = res._moments
+    for angle in (1e-3, 0.1, 1.0, np.pi):
+        qe = O.quat_mul(O.axis_angle_quat(rng.normal(size=3), angle), res.quaternion)
+        lam = qe @ N @ qe
+        want = (mu[3] - lam) / (mu[3] - mu[0])
+        t = assess(m.b, m.spp, m.sqq, m.total, 30, m.exp_p, m.exp_q, qe, O.quat_to_matrix(qe), 1.0,
+                   res.centroid_source, False)
+        assert abs(float(t["gap"]) - want) <= 1e-12 + 1e-9 * want
+        assert bool(t["certified"]) is False                  # even 1e-3 rad is far above rounding
+
+
+def test_paper_on_its_singular_family_is_flagged_by_the_library():
+    rng = np.random.default_rng(3)
+    R = O.quat_to_matrix(O.axis_angle_quat((1.0, 0.0, 0.0), np.pi / 2))
+    P = rng.normal(size=(300, 3))
+    res = rotorreg.register(P, P @ R.T + 1.0, method="paper")
+    assert O.rot_error(res.rotation, R) > 0.1                # the paper's Algorithm 1 is wrong here
+    assert res.certified is False and res.optimality_gap > 0.01
+    d = res.to_dict()
+    assert d["diagnostics"]["certified"] is False and d["uncertainty"] is None
+    good = rotorreg.register(P, P @ R.T + 1.0)
+    assert good.certified is True
+
+
+def test_batch_certificate_is_per_member():
+    rng = np.random.default_rng(4)
+    P = rng.normal(size=(6, 40, 3))
+    R = O.quat_to_matrix(O.axis_angle_quat((0.0, 0.0, 1.0), np.pi / 2))
+    Q = P @ R.T
+    res = rotorreg.register(P, Q, method="paper")
+    assert res.certified.shape == (6,) and not res.certified.any()
+    ok = rotorreg.register(P, Q + 0.01 * rng.normal(size=Q.shape))
+    assert ok.certified.all() and ok.covariance.shape == (6, 6, 6)
+    for i in range(6):
+        one = rotorreg.register(P[i], Q[i] + 0.0)
+        assert one.certified
+
+
+def test_cli_flags_the_paper_failure(tmp_path):
+    rng = np.random.default_rng(5)
+    P = rng.normal(size=(200, 3))
+    R = O.quat_to_matrix(O.axis_angle_quat((1.0, 0.0, 0.0), np.pi / 2))
+    io.save(tmp_path / "a.xyz", P)
+    io.save(tmp_path / "b.xyz", P @ R.T)
+    proc = subprocess.run([EXE, "align", tmp_path / "a.xyz", tmp_path / "b.xyz", "--method", "paper",
+                           "-o", tmp_path / "t.json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "rotorreg: warning: NOT CERTIFIED" in proc.stderr and "--method rotor" in proc.stderr
+    assert "NOT OPTIMAL" in proc.stdout and "(well determined)" not in proc.stdout
+    d = json.loads((tmp_path / "t.json").read_text())
+    assert d["diagnostics"]["certified"] is False and d["diagnostics"]["optimality_gap"] > 0.1
+    proc = subprocess.run([EXE, "align", tmp_path / "a.xyz", tmp_path / "b.xyz"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and "warning" not in proc.stderr and "globally optimal" in proc.stdout
+
+
+# --- the uncertainty ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_eigen_gap_covariance_equals_the_closed_form_hessian(scale):
+    rng = np.random.default_rng(6)
+    P, Q, _, _ = _noisy(rng, n=80, sigma=0.05, spread=(3.0, 1.0, 0.3))
+    w = rng.uniform(0.5, 2.0, size=80)
+    res = rotorreg.register(P, Q, w, scale=scale)
+    W = w.sum()
+    pc, qc = P - w @ P / W, Q - w @ Q / W
+    R, s = res.rotation, res.scale
+    C = (qc * w[:, None]).T @ (pc @ R.T)                  # Σ w q̃ (R p̃)ᵀ
+    Hh = np.trace(C) * np.eye(3) - 0.5 * (C + C.T)         # half the Hessian of Σ w |q̃ − sRp̃|² / s
+    r = Q - res.apply(P)
+    sigma2 = float(w @ (r * r).sum(1)) / (3 * 80 - (7 if scale else 6))     # per unit weight
+    cov_r = sigma2 / s * np.linalg.inv(Hh)
+    np.testing.assert_allclose(res.covariance[:3, :3], cov_r, rtol=1e-9, atol=1e-15)
+    assert abs(res.noise_sigma ** 2 - sigma2 / w.mean()) <= 1e-9 * sigma2       # at the average weight
+    u = res.uncertainty()
+    assert u["rotation_deg"]["worst"] == pytest.approx(np.degrees(np.sqrt(np.linalg.eigvalsh(cov_r)[-1])))
+
+
+def _rotvec_error(R_true, R_est):
+    """δ with ``R_true = exp([δ]×) R_est``, through the quaternion of ``R_true R_estᵀ``."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R_true @ np.swapaxes(R_est, -1, -2)).as_rotvec()
+
+
+@pytest.mark.parametrize("shape,spread,sigma", [
+    ("isotropic", (1.0, 1.0, 1.0), 0.02),
+    ("planar", (1.0, 1.0, 0.0), 0.02),
+    ("elongated", (4.0, 0.5, 0.25), 0.01),
+])
+def test_monte_carlo_spread_and_coverage(shape, spread, sigma):
+    """2,400 seeded trials per geometry in one batch: the predicted 1σ of every rotation and translation
+    principal direction matches the observed spread within 10%, the 95% ellipsoid covers 93–97%."""
+    trials, n = 2400, 40
+    rng = np.random.default_rng(7)
+    base = rng.normal(size=(n, 3)) * spread + [5.0, -2.0, 1.0]
+    R = O.quat_to_matrix(O.axis_angle_quat((0.3, -0.5, 0.8), 1.1))
+    t = np.array([1.0, 2.0, -3.0])
+    P = np.broadcast_to(base, (trials, n, 3))
+    Q = base @ R.T + t + sigma * rng.normal(size=(trials, n, 3))
+    res = rotorreg.register(P, Q)
+    assert res.certified.all()
+    err = np.concatenate([_rotvec_error(R, res.rotation), t - res.translation], axis=1)   # (trials, 6)
+    cov = res.covariance
+    d2 = np.einsum("ti,tij,tj->t", err, np.linalg.inv(cov), err)
+    coverage = float((d2 <= CHI2_6_95).mean())
+    assert 0.93 <= coverage <= 0.97, coverage
+    mean_cov = cov.mean(axis=0)
+    for block in (slice(0, 3), slice(3, 6)):
+        ev, axes = np.linalg.eigh(mean_cov[block, block])
+        observed = (err[:, block] @ axes).std(axis=0)
+        np.testing.assert_allclose(observed, np.sqrt(ev), rtol=0.10)
+
+
+def test_weighted_uncertainty_models_weights_as_inverse_variances():
+    trials, n = 2000, 30
+    rng = np.random.default_rng(8)
+    base = rng.normal(size=(n, 3))
+    w = rng.uniform(0.2, 5.0, size=n)
+    R = O.quat_to_matrix(O.axis_angle_quat((1.0, 2.0, 3.0), 0.4))
+    Q = base @ R.T + 0.02 * rng.normal(size=(trials, n, 3)) / np.sqrt(w)[:, None]
+    res = rotorreg.register(np.broadcast_to(base, (trials, n, 3)), Q, w)
+    err = np.concatenate([_rotvec_error(R, res.rotation), -res.translation], axis=1)
+    d2 = np.einsum("ti,tij,tj->t", err, np.linalg.inv(res.covariance), err)
+    assert 0.93 <= float((d2 <= CHI2_6_95).mean()) <= 0.97
+
+
+def test_uncertainty_in_the_json_and_without_degrees_of_freedom():
+    rng = np.random.default_rng(9)
+    P, Q, _, _ = _noisy(rng, n=100)
+    d = rotorreg.register(P, Q).to_dict()
+    u = d["uncertainty"]
+    json.dumps(d, allow_nan=False)
+    C = np.array(u["covariance"])
+    assert C.shape == (6, 6) and np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
+    assert len(u["rotation_deg"]["principal"]) == 3 and u["rotation_deg"]["worst"] == max(u["rotation_deg"]["principal"])
+    assert u["translation"]["worst"] >= max(u["translation"]["xyz"]) - 1e-15
+    assert "target frame" in u["convention"]
+    # two pairs: 3·2 − 6 = 0 residual degrees of freedom, no uncertainty
+    three = rotorreg.register(P[:3], Q[:3])
+    assert three.to_dict()["uncertainty"] is not None
+    assert rotorreg.register(P[:2], Q[:2], allow_degenerate=True).to_dict()["uncertainty"] is None
+
+
+def test_noise_free_uncertainty_is_tiny_not_garbage():
+    rng = np.random.default_rng(10)
+    P, Q, _, _ = _noisy(rng, n=100, sigma=0.0)
+    res = rotorreg.register(P * 1e6, Q * 1e6)
+    u = res.uncertainty()
+    assert u["rotation_deg"]["worst"] < 1e-9 and u["noise_sigma"] < 1e-6
+
+
+# --- metrics that say what they are ---------------------------------------------------------------------
+
+def test_metrics_are_labelled_and_rmse_before_is_computed_like_rmse():
+    rng = np.random.default_rng(11)
+    P, Q, _, _ = _noisy(rng, n=60, sigma=0.1)
+    w = rng.uniform(0.0, 3.0, size=60)
+    res = rotorreg.register(P, Q, w)
+    m = res.to_dict()["metrics"]
+    assert m["weighted"] is True and m["weights"] == "pairs"
+    assert m["weighting"] == {"rmse": "weighted", "rmse_before": "weighted", "max": "unweighted",
+                              "median": "unweighted"}
+    r = np.linalg.norm(Q - res.apply(P), axis=1)
+    r0 = np.linalg.norm(Q - P, axis=1)
+    assert m["rmse"] == pytest.approx(np.sqrt(w @ r**2 / w.sum()), rel=1e-12)
+    assert m["rmse_before"] == pytest.approx(np.sqrt(w @ r0**2 / w.sum()), rel=1e-12)
+    assert m["rmse_unweighted"] == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-12)
+    assert m["rmse_before_unweighted"] == pytest.approx(np.sqrt(np.mean(r0**2)), rel=1e-12)
+    assert m["max"] == pytest.approx(r.max(), rel=1e-12)
+    plain = rotorreg.register(P, Q).to_dict()["metrics"]
+    assert plain["weighted"] is False and set(plain["weighting"].values()) == {"unweighted"}
+    assert "rmse_unweighted" not in plain
+
+
+def test_summary_labels_weighted_metrics(tmp_path):
+    rng = np.random.default_rng(12)
+    P, Q, _, _ = _noisy(rng, n=50, sigma=0.1)
+    io.save(tmp_path / "a.xyz", P)
+    io.save(tmp_path / "b.xyz", Q)
+    np.savetxt(tmp_path / "w.txt", rng.uniform(0.5, 2.0, size=50))
+    proc = subprocess.run([EXE, "align", tmp_path / "a.xyz", tmp_path / "b.xyz", "-w", tmp_path / "w.txt"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "rmse         weighted: before" in proc.stdout and "unweighted: before" in proc.stdout
+    assert "residuals    unweighted: max" in proc.stdout and "uncertainty  1-sigma rotation" in proc.stdout
