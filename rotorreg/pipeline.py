@@ -128,13 +128,16 @@ def nonfinite_error(src, tgt, P, Q, info) -> InputError:
 
 
 def trust_warnings(res: Registration, method: str) -> list:
-    """Warnings from the optimality certificate (docs/uncertainty.md): empty when the rotation is certified."""
+    """Warnings from a robust breakdown and the optimality certificate (docs/uncertainty.md); empty when neither."""
+    out = []
+    if res.robust is not None and res.robust.get("breakdown"):
+        out.append(f"robust registration broke down: {res.robust['breakdown']} (returned anyway: --allow-degenerate)")
     if res.certified:
-        return []
+        return out
     hint = (" (the paper's Algorithm 1 fails on the rotations with q_w - q_x + q_y - q_z = 0; "
             "use --method rotor)") if method == "paper" else ""
-    return [f"NOT CERTIFIED: the returned rotation is not the least-squares optimum (optimality gap "
-            f"{res.optimality_gap:.3g} > {CERTIFIED_BELOW:g}){hint}"]
+    return out + [f"NOT CERTIFIED: the returned rotation is not the least-squares optimum (optimality gap "
+                  f"{res.optimality_gap:.3g} > {CERTIFIED_BELOW:g}){hint}"]
 
 
 def _write_matrix(path, matrix) -> None:

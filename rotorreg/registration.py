@@ -531,7 +531,9 @@ class Registration(Transform):
 
     @property
     def well_determined(self):
-        """True where ``g_H >= 1e-4``: unique and well conditioned."""
+        """True where ``g_H >= 1e-4`` (unique and well conditioned) and a robust fit did not break down."""
+        if self.robust is not None and self.robust.get("breakdown"):
+            return False
         return _at_least(self.degeneracy, ILL_CONDITIONED_BELOW)
 
     def _distances(self, A, t) -> np.ndarray:
@@ -724,13 +726,26 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
         def fit(weights):
             return _register_arrays(P, Q, weights, scale, method)
 
-        res, inliers, threshold, iterations = robust_fit(fit, w, kernel=robust, inlier_threshold=inlier_threshold,
-                                                         shape=P.shape)
+        def minimal(Ps, Qs):
+            r = _register_arrays(Ps, Qs, None, scale, "rotor")
+            return r.rotation, r.translation, np.asarray(r.degeneracy) >= ILL_CONDITIONED_BELOW
+
+        res, inliers, threshold, iterations, info = robust_fit(
+            fit, w, kernel=robust, inlier_threshold=inlier_threshold, shape=P.shape, minimal=minimal, points=(P, Q))
         _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], None if w is None else w[inliers], True,
                           centred=True)
+        if info["breakdown"] is not None and not allow_degenerate:
+            reason = f"robust registration broke down: {info['breakdown']}"
+            err = DegenerateError(f"{reason}; pass allow_degenerate=True to get the result anyway",
+                                  degeneracy=float(res.degeneracy))
+            err.reason = reason
+            raise err
+        n_used = int(P.shape[0] if w is None else (w > 0).sum())
         res.inliers = inliers
-        res.robust = {"kernel": robust, "threshold": threshold, "iterations": int(iterations),
-                      "inliers": int(inliers.sum())}
+        res.robust = {"kernel": robust, "threshold": threshold, "threshold_given": inlier_threshold is not None,
+                      "iterations": int(iterations), "inliers": int(inliers.sum()),
+                      "inlier_fraction": float(inliers.sum()) / max(n_used, 1),
+                      "hypotheses": info["hypotheses"], "breakdown": info["breakdown"]}
         return res
     if inlier_threshold is not None:
         raise InputError("`inlier_threshold` needs `robust` (one of 'huber', 'cauchy', 'tls')")

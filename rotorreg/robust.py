@@ -13,16 +13,19 @@ Each iteration solves a weighted least-squares problem exactly (the rotor estima
 The threshold ``c`` (in the data's units) is ``inlier_threshold`` if given; otherwise it is estimated:
 a first GNC pass with a generous ``c`` (the median residual of the least-squares fit), then
 ``c = 3 · 1.4826 · median`` of the residuals that pass, repeated until it settles. That assumes that
-fewer than half of the pairs are outliers. Everything is deterministic.
+fewer than half of the pairs are outliers; :func:`breakdown_reason` says when the result contradicts it.
+With a given threshold, a consensus search over minimal 3-pair hypotheses (:func:`consensus`) seeds the
+IRLS, so that far more than half of the pairs may be outliers (90% and more). Everything is deterministic.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple
 
 from .errors import InputError
 
-__all__ = ["Kernel", "KERNELS", "robust_fit"]
+__all__ = ["Kernel", "KERNELS", "breakdown_reason", "consensus", "robust_fit", "tightest_fit"]
 
 _MAX_ITERATIONS = 200
 _GNC_FACTOR = 1.4
@@ -67,8 +70,9 @@ KERNELS: dict[str, Kernel] = {
 }
 
 
-def _irls(fit, w_user, kernel, c, res):
-    """IRLS (and GNC for TLS) from the fit ``res``; returns ``(result, weights, iterations)``."""
+def _irls(fit, w_user, kernel, c, res, warm=False):
+    """IRLS (and GNC for TLS) from the fit ``res``; returns ``(result, weights, iterations)``. ``warm``: ``res``
+    is already near the answer (a consensus fit), so GNC starts at the TLS end (large ``μ``) to stay there."""
     import numpy as np
 
     spec = KERNELS[kernel]
@@ -77,6 +81,8 @@ def _irls(fit, w_user, kernel, c, res):
     if spec.gnc:
         rmax2 = float(np.max(r)) ** 2
         mu = max(c * c / max(2.0 * rmax2 - c * c, 1e-300), 1e-6) if rmax2 > c * c else 1e12
+        if warm:
+            mu = 1e6
     w = None
     iterations = 0
     for _ in range(_MAX_ITERATIONS):
@@ -97,13 +103,119 @@ def _irls(fit, w_user, kernel, c, res):
     return res, w, iterations
 
 
-def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=None):
+def consensus(P, Q, w_user, c, solve, *, confidence=0.9999, batch=512, max_hypotheses=100_000, seed=0):
+    """The largest consensus set of minimal 3-pair hypotheses (RANSAC, Fischler & Bolles 1981), solved
+    ``batch`` at a time by the batched estimator.
+
+    ``solve(Ps, Qs)`` maps ``(K, 3, 3)`` source and target triples to ``(R (K, 3, 3), t (K, 3), ok (K,))``
+    (``ok``: the triple determines a rotation). Each batch is scored by its inlier count (``|q − Rp − t| ≤ c``)
+    on a fixed random subset of 256 pairs, and its best 8 on all pairs; sampling stops once
+    ``log(1 − confidence) / log(1 − f³)`` hypotheses were drawn for the best inlier fraction ``f`` so far
+    (or at ``max_hypotheses``). Deterministic (``seed``). Returns ``(inliers (N,) bool, hypotheses drawn)``.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    usable = np.arange(len(P)) if w_user is None else np.flatnonzero(w_user > 0)
+    nu = len(usable)
+    sub = usable[rng.permutation(nu)[:256]]
+    Ps, Qs = P[sub], Q[sub]
+    c2 = c * c
+    best, best_count = np.zeros(len(P), dtype=bool), 0
+    drawn, needed = 0, max_hypotheses
+    while drawn < needed:
+        idx = rng.integers(0, nu, size=(batch, 3))
+        idx = usable[idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])]]
+        drawn += batch
+        if not len(idx):
+            continue
+        R, t, ok = solve(P[idx], Q[idx])
+        d = Qs[None] - Ps @ np.swapaxes(R, -1, -2) - t[:, None, :]
+        score = np.where(ok, (np.einsum("kni,kni->kn", d, d) <= c2).sum(axis=1), -1)
+        for j in np.argsort(score)[-8:]:
+            if score[j] < 0:
+                continue
+            e = Q - P @ R[j].T - t[j]
+            mask = np.einsum("ni,ni->n", e, e) <= c2
+            if w_user is not None:
+                mask &= w_user > 0
+            count = int(mask.sum())
+            if count > best_count:
+                best, best_count = mask, count
+        f = best_count / nu
+        if f >= 1.0:
+            break
+        if f > 0:
+            needed = min(max_hypotheses, int(math.ceil(math.log(1.0 - confidence) / math.log1p(-f ** 3))))
+    return best, drawn
+
+
+def tightest_fit(P, Q, w_user, solve, fitted, *, fraction=0.05, hypotheses=4096, seed=1):
+    """Least k-th order residual (Rousseeuw's LMedS with the ``fraction`` quantile instead of the median)
+    over ``hypotheses`` minimal 3-pair hypotheses, on a fixed subset of 256 pairs, next to the same
+    quantile of the ``fitted`` residuals ``(N,)`` on that subset. A model that fits ``fraction`` of the pairs
+    several times tighter than the result means the result is not the inliers' model (breakdown).
+    Returns ``(best k-th residual, fitted k-th residual)``."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    usable = np.arange(len(P)) if w_user is None else np.flatnonzero(w_user > 0)
+    sub = usable[rng.permutation(len(usable))[:256]]
+    k = max(8, int(fraction * len(sub)))
+    if len(sub) <= k:
+        return math.inf, 0.0
+    idx = usable[rng.integers(0, len(usable), size=(hypotheses, 3))]
+    R, t, ok = solve(P[idx], Q[idx])
+    d = Q[sub][None] - P[sub] @ np.swapaxes(R, -1, -2) - t[:, None, :]
+    r2 = np.partition(np.einsum("kni,kni->kn", d, d), k, axis=1)[:, k]
+    best = float(np.sqrt(np.min(np.where(ok, r2, np.inf))))
+    return best, float(np.partition(fitted[sub], k)[k])
+
+
+#: Fewer inliers than this is a consensus too small to trust (it could be chance).
+MIN_CONSENSUS = 8
+#: Without a threshold: an inlier fraction below this breaks the median-based estimate's assumption.
+MIN_AUTO_FRACTION = 0.5
+
+
+def breakdown_reason(r, c, threshold_given, n_used, tightest=None) -> str | None:
+    """Why the robust result cannot be trusted, or None: the consensus set is small, or (automatic
+    threshold) fewer than half the pairs are inliers, or the residuals do not separate into inliers and
+    outliers, or (``tightest``, from :func:`tightest_fit`) a model fits 5% of the pairs over 3× tighter.
+    For Gaussian inlier noise the threshold ``c = 3·1.4826·median`` is about 6.8σ and only ~1% of
+    the inliers lie in ``(c/2, c]``; a broken fit's residuals fill that band (see the README, robust mode)."""
+
+    inl = r <= c
+    k = int(inl.sum())
+    if k < MIN_CONSENSUS:
+        return f"only {k} pairs agree within the threshold {c:.6g} (fewer than {MIN_CONSENSUS})"
+    if threshold_given:
+        return None
+    if k < MIN_AUTO_FRACTION * n_used:
+        return (f"only {k} of {n_used} pairs ({100 * k / n_used:.1f}%) are inliers, but the estimated threshold "
+                "assumes fewer than half are outliers; give --inlier-threshold")
+    if tightest is not None and tightest[1] > 3.0 * tightest[0]:
+        return (f"a model that fits 5% of the pairs {tightest[1] / max(tightest[0], 1e-300):.3g}x tighter than the "
+                f"result exists (estimated threshold {c:.6g}): more than half of the pairs are likely outliers; "
+                "give --inlier-threshold")
+    band = int(((r > 0.5 * c) & inl).sum())
+    expected = 0.0085 * k
+    if band > max(0.05 * k, expected + 4.0 * math.sqrt(expected) + 2.0):
+        return (f"the residuals do not separate into inliers and outliers ({band} of the {k} inliers lie "
+                f"between half the estimated threshold {c:.6g} and it; about {expected:.0f} expected); "
+                "give --inlier-threshold")
+    return None
+
+
+def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=None, minimal=None, points=None):
     """Robust registration by IRLS around a weighted least-squares solver (see the module docstring).
 
     ``fit(weights)`` returns the :class:`~rotorreg.Registration` of the weighted problem on arrays the
     caller has validated (``weights`` ``None`` or ``(N,)``), degenerate or not; ``shape`` is the data's
-    shape, checked to be one problem ``(N, 3)``. Returns ``(result, inliers (N,) bool, threshold,
-    iterations)``; ``result`` is the fit with the last weights.
+    shape, checked to be one problem ``(N, 3)``. With ``inlier_threshold``, ``minimal`` (the batched
+    solver of :func:`consensus`) and ``points`` ``(P, Q)``, a consensus search seeds the IRLS. Returns
+    ``(result, inliers (N,) bool, threshold, iterations, info)``; ``result`` is the fit with the last
+    weights, ``info`` has ``hypotheses`` (0 without consensus) and ``breakdown`` (a reason or None).
     """
     import numpy as np
 
@@ -117,9 +229,17 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
         raise InputError(f"robust registration takes one problem of shape (N, 3), got {tuple(shape)}")
     res = fit(w_user)
     total = 0
+    hypotheses = 0
+    n_used = int(res.n if w_user is None else (w_user > 0).sum())
     if inlier_threshold is not None:
         c = float(inlier_threshold)
-        res, w, total = _irls(fit, w_user, kernel, c, res)
+        warm = False
+        if minimal is not None and points is not None and n_used >= 6:
+            mask, hypotheses = consensus(points[0], points[1], w_user, c, minimal)
+            if mask.sum() >= 3:
+                res = fit(mask.astype(float) if w_user is None else mask * w_user)
+                warm = True
+        res, w, total = _irls(fit, w_user, kernel, c, res, warm=warm)
     else:
         r = res.residuals
         c = float(np.median(r)) or float(np.max(r)) or 1.0
@@ -138,5 +258,13 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
         if kernel != "tls":
             res, w, its = _irls(fit, w_user, kernel, c, res)
             total += its
-    inliers = res.residuals <= c
-    return res, inliers, c, total
+    r = res.residuals
+    inliers = r <= c
+    if w_user is not None:
+        inliers &= w_user > 0
+    tightest = None
+    if inlier_threshold is None and minimal is not None and points is not None and n_used >= 6:
+        tightest = tightest_fit(points[0], points[1], w_user, minimal, r)
+    reason = breakdown_reason(r[w_user > 0] if w_user is not None else r, c, inlier_threshold is not None, n_used,
+                              tightest)
+    return res, inliers, c, total, {"hypotheses": int(hypotheses), "breakdown": reason}

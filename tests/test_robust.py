@@ -77,3 +77,69 @@ def test_bad_robust_arguments():
         rotorreg.register(P, Q, robust="tls", inlier_threshold=-1.0)
     with pytest.raises(InputError, match="robust"):
         rotorreg.register(P, Q, inlier_threshold=0.1)
+
+
+# --- consensus seeding and breakdown detection (issue 9) -------------------------------------------------
+
+def _rot_angle(R, R_true):
+    c = (np.trace(R @ R_true.T) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ninety_percent_outliers_with_a_threshold(seed):
+    """Consensus over minimal triples, then GNC-TLS: 90% random outliers, noise within the threshold."""
+    P, Q, pair = _pair(seed, outliers=0.9, noise=2e-3)
+    sigma = float(pair.params["noise_sigma"])
+    res = rotorreg.register(P, Q, robust="tls", inlier_threshold=5 * sigma * np.sqrt(3))
+    assert _rot_angle(res.rotation, pair.transform.rotation) <= 1e-3
+    assert res.robust["hypotheses"] > 0 and res.robust["breakdown"] is None and res.well_determined
+    assert 0.08 <= res.robust["inlier_fraction"] <= 0.12
+    assert res.robust["inliers"] == int(res.inliers.sum())
+    assert rotorreg.register(P, Q).rotation is not None and _rot_angle(rotorreg.register(P, Q).rotation,
+                                                                       pair.transform.rotation) > 0.01
+
+
+def test_automatic_threshold_breakdown_is_an_error_not_a_silent_answer():
+    P, Q, pair = _pair(3, outliers=0.8)
+    with pytest.raises(rotorreg.DegenerateError, match="robust registration broke down"):
+        rotorreg.register(P, Q, robust="tls")
+    res = rotorreg.register(P, Q, robust="tls", allow_degenerate=True)
+    assert res.robust["breakdown"] and res.well_determined is False
+    d = res.to_dict()
+    assert d["diagnostics"]["well_determined"] is False and d["robust"]["breakdown"]
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.3])
+def test_automatic_threshold_without_breakdown_says_nothing(outliers):
+    P, Q, pair = _pair(4, outliers=outliers)
+    res = rotorreg.register(P, Q, robust="tls")
+    assert res.robust["breakdown"] is None and res.well_determined
+    assert res.robust["inlier_fraction"] == pytest.approx(1.0 - outliers, abs=0.02)
+    assert _rot_angle(res.rotation, pair.transform.rotation) <= 1e-3
+
+
+def test_cli_breakdown_exit_code_and_allow_degenerate(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).with_name("rotorreg"))
+    P, Q, _ = _pair(5, outliers=0.8)
+    from rotorreg import io
+
+    io.save(tmp_path / "a.ply", P)
+    io.save(tmp_path / "b.ply", Q)
+    args = [exe, "align", tmp_path / "a.ply", tmp_path / "b.ply", "--robust", "tls", "-o", tmp_path / "t.json"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "robust registration broke down" in lines[0] and "--allow-degenerate" in lines[0]
+    assert not (tmp_path / "t.json").exists()
+    proc = subprocess.run(args + ["--allow-degenerate"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "rotorreg: warning: robust registration broke down" in proc.stderr
+    d = json.loads((tmp_path / "t.json").read_text())
+    assert d["diagnostics"]["well_determined"] is False
+    assert "inlier_fraction" in d["robust"] and "% , threshold" not in proc.stdout and "inliers (" in proc.stdout
