@@ -30,6 +30,7 @@ class AlignReport:
     transform: Transform
     written: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    initial: Registration | None = None     # with refine: the alignment of the given pairs, before ICP
 
 
 def check_outputs(inputs: dict, outputs: dict) -> None:
@@ -155,8 +156,13 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
                 weights: PathLike | None = None, scale: bool = False, method: str = "rotor", invert: bool = False,
                 drop_invalid: bool = False, allow_degenerate: bool = False, robust: str | None = None,
                 inlier_threshold: float | None = None, rerun_up: str | None = None,
-                rerun_max_points: int | None = None) -> AlignReport:
+                rerun_max_points: int | None = None, refine: str | None = None,
+                refine_max_distance: float | None = None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
+
+    With ``refine`` (``"icp"`` or ``"icp-plane"``, :mod:`rotorreg.refine`) the alignment of the pairs is only
+    the start: ICP on all points of both files refines it, and the result describes ICP's final
+    correspondence set; ``data["refine"]`` records the initial transform, its metrics and what ICP did.
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
     on any error no output is created and existing files are untouched.
@@ -169,6 +175,10 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         raise UsageError("--inliers-out needs --robust (huber, cauchy or tls)")
     if inlier_threshold is not None and robust is None:
         raise UsageError("--inlier-threshold needs --robust (huber, cauchy or tls)")
+    if refine_max_distance is not None and refine is None:
+        raise UsageError("--refine-max-distance needs --refine (icp or icp-plane)")
+    if refine is not None and scale:
+        raise UsageError("--refine estimates a rigid transform; it cannot be combined with --scale")
 
     src = io.load(source)
     tgt = io.load(target)
@@ -193,10 +203,25 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         warnings.append(f"the rotation is ill-determined (g_H = {res.degeneracy:.3g} < {ILL_CONDITIONED_BELOW:g}): "
                         "nearly collinear or symmetric points; expect an error of about 2e-16/g_H rad or more")
 
+    initial = None
+    if refine is not None:
+        from .refine import refine_icp
+
+        initial = res
+        warnings += [f"initial alignment of the pairs: {w}" for w in trust_warnings(res, method)]
+        res, icp, _ = refine_icp(src.points, tgt.points, initial, mode=refine, max_distance=refine_max_distance,
+                                 initial_rmse=initial.rmse, target_faces=tgt.faces,
+                                 register_options={"method": method, "allow_degenerate": allow_degenerate})
+        if not icp["converged"]:
+            warnings.append(f"ICP did not settle within its iteration cap ({icp['iterations']} iterations)")
     warnings += trust_warnings(res, method)
 
     T = res.inverse() if invert else res
     data = res.to_dict()
+    if initial is not None:
+        first = initial.to_dict()
+        data["refine"] = {**icp, "initial": {k: first[k] for k in ("matrix", "rotation", "translation", "quaternion",
+                                                                   "metrics", "diagnostics") if k in first}}
     if invert:
         data.update(T.to_dict())     # matrix, rotation, translation, scale of T_source_target
     data["direction"] = "T_source_target (maps target into source)" if invert else \
@@ -208,7 +233,7 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     data["weights"] = None if weights is None else str(weights)
     data["rotorreg_version"] = __version__
 
-    report = AlignReport(data=data, result=res, transform=T, warnings=warnings)
+    report = AlignReport(data=data, result=res, transform=T, warnings=warnings, initial=initial)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
                   rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points)
     return report
@@ -229,9 +254,10 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if inliers_out is not None:
             with open(group.stage(inliers_out), "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
-                n = len(res.inliers)
+                pairs = report.initial or res           # the inliers among the given pairs
+                n = len(pairs.inliers)
                 si, ti = (np.arange(n) if v is None else v for v in (info["source_index"], info["target_index"]))
-                for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
+                for i, j, ok in zip(si.tolist(), ti.tolist(), pairs.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
             from .recording import DEFAULT_MAX_POINTS, default_up, log_alignment, open_recording
@@ -240,7 +266,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
             faces_ok = info["identity"]
             notes = [f"{report.data['method']} method: `{src.path}` ({src.format}) → `{tgt.path}` ({tgt.format})"]
             with open_recording(str(tmp)) as rec:
-                log_alignment(rec, P, Q, res, residuals=None,
+                log_alignment(rec, P, Q, res if report.initial is None else report.transform, residuals=None,
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
                               up=rerun_up or default_up(tgt.format, src.format),

@@ -111,8 +111,15 @@ def estimation_options(fn):
 @estimation_options
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
+@click.option("--refine", type=click.Choice(["icp", "icp-plane"]),
+              help="Refine the alignment of the pairs by ICP on all points of both files (Open3D: "
+                   "point-to-point, or point-to-plane with normals from the target mesh or estimated); "
+                   "needs rotorreg[icp].")
+@click.option("--refine-max-distance", type=click.FloatRange(min=0, min_open=True), callback=_finite,
+              help="With --refine: ICP correspondence distance in the data's units (default: coarse to fine "
+                   "from max(3 x the pairs' rmse, 1% of the target's size)).")
 def align(source, target, output, as_json, matrix_out, aligned, rerun_path, rerun_up, rerun_max_points,
-          correspondences, weights, inliers_out, **estimation):
+          correspondences, weights, inliers_out, refine, refine_max_distance, **estimation):
     """Align SOURCE onto TARGET: estimate T_target_source with target = R*source + t.
 
     Points pair by index (same vertex order and count) unless --correspondences is given.
@@ -135,6 +142,8 @@ def align(source, target, output, as_json, matrix_out, aligned, rerun_path, reru
         **estimation,
         rerun_up=rerun_up,
         rerun_max_points=rerun_max_points,
+        refine=refine,
+        refine_max_distance=refine_max_distance,
     )
     for line in report.warnings:
         click.echo(f"rotorreg: warning: {line}", err=True)

@@ -46,6 +46,14 @@ def format_summary(report) -> str:
         lines.append(f"  uncertainty  1-sigma rotation {u['rotation_deg']['worst']:.3g} deg (worst axis), "
                      f"translation {u['translation']['worst']:.3g} (worst direction); noise sigma "
                      f"{u['noise_sigma']:.3g}")
+    ref = d.get("refine")
+    if ref:
+        im = ref["initial"]["metrics"]
+        lines.append(f"  refined      {ref['mode']} on all points: {ref['iterations']} iterations in "
+                     f"{len(ref['stages'])} stage(s), final distance {ref['stages'][-1]:.6g}, fitness "
+                     f"{ref['fitness']:.4g}, inlier rmse {ref['inlier_rmse']:.6g}, {ref['correspondences']} pairs")
+        lines.append(f"  initial      from {im['n']} given pairs: rmse {im['rmse']:.6g} "
+                     "(the metrics above are of ICP's final correspondences)")
     for w in report.warnings:
         lines.append(f"  warning      {w}")
     rob = d.get("robust")
