@@ -220,6 +220,109 @@ def bench_robust(echo, quick=False):
     return rows
 
 
+def bench_trust(echo, quick=False):
+    """Issue 9: the certificate and the uncertainty add ≤ 5% to ``register`` at N = 1000 and 1e6 (they are
+    computed on first access; here register + .certified + .covariance against register alone); and the
+    Monte Carlo check of the predicted uncertainty (≥ 2,000 trials per geometry)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    echo("certificate + uncertainty: register(P, Q) then .certified and .covariance, against register alone")
+    echo(f"{'N':>9} {'register':>11} {'+ trust':>11} {'extra':>8}")
+    for n in ([1000, 100_000] if quick else [1000, 1_000_000]):
+        P, Q = _random_pair(n, rng)
+        t_plain = _best(lambda: rotorreg.register(P, Q))
+
+        def trusted():
+            r = rotorreg.register(P, Q)
+            return r.certified, r.covariance
+
+        t_trust = _best(trusted)
+        echo(f"{n:>9} {_fmt_time(t_plain):>11} {_fmt_time(t_trust):>11} {100 * (t_trust / t_plain - 1):7.1f}%")
+    trials = 2000 if quick else 10_000
+    n = 40
+    chi2_6_95 = 12.591587243743977
+    echo(f"Monte Carlo: {trials} noisy trials per geometry, N = {n}, one batched register call each")
+    echo(f"  {'geometry':<10} {'coverage 95%':>13} {'rot 1σ observed/predicted (3 axes)':>38} "
+         f"{'trans 1σ obs/pred (3 axes)':>30}")
+    for name, spread, sigma in (("isotropic", (1.0, 1.0, 1.0), 0.02), ("planar", (1.0, 1.0, 0.0), 0.02),
+                                ("elongated", (4.0, 0.5, 0.25), 0.01)):
+        base = rng.normal(size=(n, 3)) * spread + [5.0, -2.0, 1.0]
+        R = Rotation.random(random_state=rng).as_matrix()
+        t = rng.normal(size=3)
+        Q = base @ R.T + t + sigma * rng.normal(size=(trials, n, 3))
+        res = rotorreg.register(np.broadcast_to(base, Q.shape), Q)
+        err = np.concatenate([Rotation.from_matrix(R @ np.swapaxes(res.rotation, 1, 2)).as_rotvec(),
+                              t - res.translation], axis=1)
+        cov = res.covariance
+        cover = float((np.einsum("ti,tij,tj->t", err, np.linalg.inv(cov), err) <= chi2_6_95).mean())
+        ratios = []
+        for block in (slice(0, 3), slice(3, 6)):
+            ev, axes = np.linalg.eigh(cov.mean(axis=0)[block, block])
+            ratios.append((err[:, block] @ axes).std(axis=0) / np.sqrt(ev))
+        echo(f"  {name:<10} {100 * cover:12.2f}% {'  '.join(f'{v:.3f}' for v in ratios[0]):>38} "
+             f"{'  '.join(f'{v:.3f}' for v in ratios[1]):>30}")
+    echo("")
+
+
+def bench_robust_90(echo, quick=False):
+    """Issue 9: 90% random outliers among 10,000 pairs, noise within the threshold: consensus + GNC-TLS
+    against Open3D's registration_ransac_based_on_correspondence at the same threshold (target ≤ 3× its time
+    at equal or better accuracy)."""
+    from scipy.spatial.transform import Rotation
+
+    o3d = _open3d()
+    n, trials = 10_000, (2 if quick else 5)
+    echo(f"robust, 90% outliers: {n} pairs, Gaussian points, noise 0.005, threshold 0.03 (median / worst of "
+         f"{trials} seeds)")
+    rows = {}
+    for seed in range(trials):
+        rng = np.random.default_rng(100 + seed)
+        P = rng.normal(size=(n, 3))
+        R_true = Rotation.random(random_state=rng).as_matrix()
+        t_true = rng.normal(size=3)
+        Q = P @ R_true.T + t_true + 0.005 * rng.normal(size=(n, 3))
+        bad = rng.permutation(n)[: int(0.9 * n)]
+        Q[bad] = rng.uniform(Q.min(0), Q.max(0), size=(len(bad), 3))
+
+        def record(name, fn):
+            t0 = time.perf_counter()
+            R, t = fn()
+            dt = time.perf_counter() - t0
+            rows.setdefault(name, []).append((float(np.linalg.norm(Rotation.from_matrix(R @ R_true.T).as_rotvec())),
+                                              float(np.linalg.norm(t - t_true)), dt))
+
+        def ours():
+            r = rotorreg.register(P, Q, robust="tls", inlier_threshold=0.03)
+            return r.rotation, r.translation
+
+        record("rotorreg tls", ours)
+        if o3d is not None:
+            idx = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
+
+            def ransac():
+                o3d.utility.random.seed(seed)
+                a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+                b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
+                res = o3d.pipelines.registration.registration_ransac_based_on_correspondence(
+                    a, b, idx, 0.03, o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
+                    o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.9999))
+                M = np.asarray(res.transformation)
+                return M[:3, :3], M[:3, 3]
+
+            record("open3d RANSAC", ransac)
+    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'time':>11}")
+    for name, vals in rows.items():
+        a = np.array(vals)
+        echo(f"  {name:<16} {np.median(a[:, 0]):10.2e} / {a[:, 0].max():9.2e} "
+             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11}")
+    if "open3d RANSAC" in rows:
+        ratio = np.median(np.array(rows["rotorreg tls"])[:, 2]) / np.median(np.array(rows["open3d RANSAC"])[:, 2])
+        echo(f"  time ratio rotorreg / open3d = {ratio:.3f} (target <= 3)")
+    echo("")
+    return rows
+
+
 def _run_child(args):
     """Run a command with output discarded; return its wall time in seconds."""
     with tempfile.TemporaryFile() as err:
@@ -352,6 +455,9 @@ def run_benchmarks(quick=False, only="all", echo=print):
         bench_batch(echo, quick)
     if only in ("robust", "all"):
         bench_robust(echo, quick)
+        bench_robust_90(echo, quick)
+    if only in ("trust", "all"):
+        bench_trust(echo, quick)
     if only in ("cli", "all"):
         bench_cli(echo, quick)
     if only in ("batch-files", "all"):
@@ -360,7 +466,7 @@ def run_benchmarks(quick=False, only="all", echo=print):
         bench_batch_files(echo, quick)
 
 
-TABLES = ("register", "batch", "robust", "cli", "batch-files", "all")
+TABLES = ("register", "batch", "robust", "trust", "cli", "batch-files", "all")
 
 
 def main(argv=None) -> int:

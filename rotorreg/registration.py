@@ -595,7 +595,7 @@ class Registration(Transform):
         return self._trust
 
     def _scalar(self, v):
-        return v.item() if np.ndim(v) == 0 else v
+        return v.item() if np.ndim(v) == 0 and hasattr(v, "item") else v
 
     @property
     def optimality_gap(self):

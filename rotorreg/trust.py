@@ -24,6 +24,8 @@ COVARIANCE_CONVENTION = (
     "rotation error in the target frame, R_true = exp([dtheta]x) R (radians), t the translation (data units); "
     "isotropic noise of variance noise_sigma^2/w_j on the target points; docs/uncertainty.md. "
     "Open3D's information matrix of the same fit is noise_sigma^2 * inv(J C J^T), J = [[I, 0], [[t]x, I]]")
+#: Σ w r² from the moments loses ``ε / this`` of its relative accuracy to cancellation below this fraction.
+_CANCELS_BELOW = 1e-10
 #: ``optimality_gap`` at or below this is rounding: the result is certified globally optimal.
 CERTIFIED_BELOW = 1e-12
 
@@ -81,6 +83,9 @@ def assess(b, spp, sqq, total, n_used, exp_p, exp_q, quaternion, rotation, scale
     """
     import numpy as np
 
+    if isinstance(spp, float):
+        return _assess_single(np, b, spp, sqq, total, n_used, exp_p, exp_q, quaternion, rotation, scale,
+                              centroid_source, has_scale, rss)
     N = horn_array(b)
     q = np.asarray(quaternion, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -95,7 +100,7 @@ def assess(b, spp, sqq, total, n_used, exp_p, exp_q, quaternion, rotation, scale
     s_sc = np.ldexp(np.asarray(scale, dtype=np.float64), np.asarray(exp_p) - np.asarray(exp_q))
     big = np.asarray(sqq) + s_sc * s_sc * np.asarray(spp)
     rss_sc = np.asarray(sqq) - 2.0 * s_sc * lam + s_sc * s_sc * np.asarray(spp)
-    from_moments = rss_sc > 1e-6 * big
+    from_moments = rss_sc > _CANCELS_BELOW * big
     if rss is not None:
         rss_sc = np.where(from_moments, rss_sc, rss)
     rss_sc = np.maximum(rss_sc, 0.0)
@@ -141,6 +146,73 @@ def _finish(np, lam, gap, certified, from_moments, sigma2_sc, cov_r, spp, total,
     cov[..., :3, 3:] = np.swapaxes(cross, -1, -2)
     cov[..., 3:, 3:] = cov_t
     return {"lambda_q": lam, "gap": gap, "certified": certified, "sigma2": sigma2, "covariance": cov,
+            "rss_from_moments": from_moments}
+
+
+def _assess_single(np, b, spp, sqq, total, n_used, exp_p, exp_q, quaternion, rotation, scale, centroid_source,
+                   has_scale, rss):
+    """:func:`assess` for one problem: one LAPACK ``eigh`` of the 4×4, the rest on Python floats (a few µs)."""
+    import math
+
+    from .rotor import horn_matrix
+
+    n00, n01, n02, n03, n11, n12, n13, n22, n23, n33 = horn_matrix(b)
+    Nl = [[n00, n01, n02, n03], [n01, n11, n12, n13], [n02, n12, n22, n23], [n03, n13, n23, n33]]
+    mu_a, V_a = np.linalg.eigh(np.array(Nl))
+    mu = mu_a.tolist()
+    V = V_a.T.tolist()                              # V[k] = the eigenvector of mu[k]
+    w, x, y, z = (float(v) for v in quaternion)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    q = (w / norm, x / norm, y / norm, z / norm)
+    lam = sum(q[i] * sum(Nl[i][j] * q[j] for j in range(4)) for i in range(4))
+    spread = mu[3] - mu[0]
+    gap = max(mu[3] - lam, 0.0) / spread if spread > 0 else 0.0
+    s_sc = math.ldexp(float(scale), exp_p - exp_q)
+    big = sqq + s_sc * s_sc * spp
+    rss_sc = sqq - 2.0 * s_sc * lam + s_sc * s_sc * spp
+    from_moments = rss_sc > _CANCELS_BELOW * big
+    if rss is not None and not from_moments:
+        rss_sc = float(rss)
+    rss_sc = max(rss_sc, 0.0)
+    dof = 3.0 * float(n_used) - (7.0 if has_scale else 6.0)
+    sigma2_sc = rss_sc / dof if dof > 0 else math.nan
+    w1, x1 = V[3][0], (-V[3][1], -V[3][2], -V[3][3])
+    cov_r = [[0.0] * 3 for _ in range(3)]
+    for k in range(3):
+        vk = V[k]
+        a0, a = vk[0], vk[1:]
+        u = [a0 * x1[i] + w1 * a[i] for i in range(3)]
+        u[0] += a[1] * x1[2] - a[2] * x1[1]
+        u[1] += a[2] * x1[0] - a[0] * x1[2]
+        u[2] += a[0] * x1[1] - a[1] * x1[0]
+        d = mu[3] - mu[k]
+        f = (2.0 * sigma2_sc / s_sc / d) if d > 0 else math.inf
+        for i in range(3):
+            for j in range(3):
+                cov_r[i][j] += f * u[i] * u[j]
+    try:
+        sigma2 = math.ldexp(sigma2_sc, 2 * exp_q)
+    except OverflowError:                          # squares of data beyond ~1e154: covariance not finite
+        sigma2 = math.inf
+    cr = np.array(cov_r)
+    with np.errstate(over="ignore", invalid="ignore"):
+        a0, a1, a2 = (float(scale) * (np.asarray(rotation) @ np.asarray(centroid_source))).tolist()
+        A = np.array([[0.0, -a2, a1], [a2, 0.0, -a0], [-a1, a0, 0.0]])
+        cross = A @ cr
+        cov = np.empty((6, 6))
+        cov[:3, :3] = cr
+        cov[3:, :3] = cross
+        cov[:3, 3:] = cross.T
+        cov[3:, 3:] = cross @ A.T
+        var = sigma2 / total
+        if has_scale:
+            spp_real = math.ldexp(spp, 2 * exp_p) if spp > 0 else 0.0
+            var_s = sigma2 / spp_real if spp_real > 0 else 0.0
+            aa = np.array([a0, a1, a2]) / float(scale)
+            cov[3:, 3:] += var_s * np.outer(aa, aa)
+        for i in range(3, 6):
+            cov[i, i] += var
+    return {"lambda_q": lam, "gap": gap, "certified": gap <= CERTIFIED_BELOW, "sigma2": sigma2, "covariance": cov,
             "rss_from_moments": from_moments}
 
 

@@ -240,3 +240,20 @@ def test_summary_labels_weighted_metrics(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "rmse         weighted: before" in proc.stdout and "unweighted: before" in proc.stdout
     assert "residuals    unweighted: max" in proc.stdout and "uncertainty  1-sigma rotation" in proc.stdout
+
+
+def test_covariance_converts_to_open3d_information_matrix():
+    """docs/uncertainty.md: Open3D's information matrix of the same fit is σ̂²·(J C Jᵀ)⁻¹, J = [[I, 0], [[t]×, I]]."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(13)
+    P, Q, _, _ = _noisy(rng, n=400, sigma=0.002, spread=(2.0, 1.0, 0.5))
+    res = rotorreg.register(P, Q)
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
+    info = np.asarray(o3d.pipelines.registration.get_information_matrix_from_point_clouds(a, b, 0.02, res.matrix))
+    t = res.translation
+    K = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    J = np.block([[np.eye(3), np.zeros((3, 3))], [K, np.eye(3)]])
+    mine = res.noise_sigma ** 2 * np.linalg.inv(J @ res.covariance @ J.T)
+    np.testing.assert_allclose(mine, info, rtol=1e-3, atol=1e-3 * np.abs(info).max())
