@@ -300,17 +300,18 @@ def bench_robust_90(echo, quick=False):
         if o3d is not None:
             idx = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
 
-            def ransac():
+            def ransac(iterations):
                 o3d.utility.random.seed(seed)
                 a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
                 b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
                 res = o3d.pipelines.registration.registration_ransac_based_on_correspondence(
                     a, b, idx, 0.03, o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
-                    o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.9999))
+                    o3d.pipelines.registration.RANSACConvergenceCriteria(iterations, 0.9999))
                 M = np.asarray(res.transformation)
                 return M[:3, :3], M[:3, 3]
 
-            record("open3d RANSAC", ransac)
+            record("open3d RANSAC", lambda: ransac(100_000))
+            record("open3d 10k its", lambda: ransac(10_000))
     echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'time':>11}")
     for name, vals in rows.items():
         a = np.array(vals)

@@ -169,7 +169,8 @@ def tightest_fit(P, Q, w_user, solve, fitted, *, fraction=0.05, hypotheses=4096,
     d = Q[sub][None] - P[sub] @ np.swapaxes(R, -1, -2) - t[:, None, :]
     r2 = np.partition(np.einsum("kni,kni->kn", d, d), k, axis=1)[:, k]
     best = float(np.sqrt(np.min(np.where(ok, r2, np.inf))))
-    return best, float(np.partition(fitted[sub], k)[k])
+    floor = 1e-13 * float(np.abs(Q[sub]).max())      # residuals below this are rounding, noise-free data alike
+    return max(best, floor), float(np.partition(fitted[sub], k)[k])
 
 
 #: Fewer inliers than this is a consensus too small to trust (it could be chance).
@@ -178,10 +179,11 @@ MIN_CONSENSUS = 8
 MIN_AUTO_FRACTION = 0.5
 
 
-def breakdown_reason(r, c, threshold_given, n_used, tightest=None) -> str | None:
+def breakdown_reason(r, c, threshold_given, n_used, tightest=None, rounding=0.0) -> str | None:
     """Why the robust result cannot be trusted, or None: the consensus set is small, or (automatic
     threshold) fewer than half the pairs are inliers, or the residuals do not separate into inliers and
     outliers, or (``tightest``, from :func:`tightest_fit`) a model fits 5% of the pairs over 3× tighter.
+    A threshold at or below ``rounding`` (noise-free inliers) skips the distribution checks.
     For Gaussian inlier noise the threshold ``c = 3·1.4826·median`` is about 6.8σ and only ~1% of
     the inliers lie in ``(c/2, c]``; a broken fit's residuals fill that band (see the README, robust mode)."""
 
@@ -198,6 +200,8 @@ def breakdown_reason(r, c, threshold_given, n_used, tightest=None) -> str | None
         return (f"a model that fits 5% of the pairs {tightest[1] / max(tightest[0], 1e-300):.3g}x tighter than the "
                 f"result exists (estimated threshold {c:.6g}): more than half of the pairs are likely outliers; "
                 "give --inlier-threshold")
+    if c <= rounding:
+        return None
     band = int(((r > 0.5 * c) & inl).sum())
     expected = 0.0085 * k
     if band > max(0.05 * k, expected + 4.0 * math.sqrt(expected) + 2.0):
@@ -265,6 +269,7 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
     tightest = None
     if inlier_threshold is None and minimal is not None and points is not None and n_used >= 6:
         tightest = tightest_fit(points[0], points[1], w_user, minimal, r)
+    rounding = 1e-12 * float(np.abs(res._target).max())
     reason = breakdown_reason(r[w_user > 0] if w_user is not None else r, c, inlier_threshold is not None, n_used,
-                              tightest)
+                              tightest, rounding)
     return res, inliers, c, total, {"hypotheses": int(hypotheses), "breakdown": reason}

@@ -143,3 +143,14 @@ def test_cli_breakdown_exit_code_and_allow_degenerate(tmp_path):
     d = json.loads((tmp_path / "t.json").read_text())
     assert d["diagnostics"]["well_determined"] is False
     assert "inlier_fraction" in d["robust"] and "% , threshold" not in proc.stdout and "inliers (" in proc.stdout
+
+
+def test_noise_free_inliers_are_not_a_breakdown():
+    """Exact inliers: every residual is rounding; the tighter-model check must not compare rounding to rounding."""
+    rng = np.random.default_rng(6)
+    P = rng.normal(size=(400, 3))
+    R = rotorreg.register(rng.normal(size=(5, 3)), rng.normal(size=(5, 3))).rotation
+    Q = P @ R.T + [0.5, -1.0, 2.0]
+    Q[::5] = rng.uniform(-5, 5, size=(80, 3))
+    res = rotorreg.register(P, Q, robust="tls")
+    assert res.robust["breakdown"] is None and res.robust["inliers"] == 320
