@@ -6,11 +6,11 @@ Open3D's (``registration_icp``, run one iteration at a time so that the iteratio
 stopped on Open3D's own criteria, made relative). The final transform is rotorreg's exact least-squares
 fit to ICP's final correspondence set — for point-to-point ICP the fixpoint of its own step, for
 point-to-plane the same pairs fitted point to point (on the scans in tests/test_refine.py the two agree
-to 1e-5 rad) — so the optimality certificate and the uncertainty describe that set.
+to ~1e-4 rad) — so the optimality certificate and the uncertainty describe that set.
 
 Partial overlap: points outside the other scan's overlap pull towards its border when the correspondence
 distance is wide, so without ``max_distance`` the ICP runs coarse to fine: from
-:func:`default_max_distance`, each stage converged, the distance shrinks by 0.7 until it is at most twice
+:func:`default_max_distance`, each stage converged, the distance shrinks by 0.7 until it is at most 1.5 times
 the inlier rmse (about the sampling spacing plus noise). A given ``max_distance`` is used alone.
 
 Open3D is imported only here (the ``icp`` extra: ``pip install 'rotorreg[icp]'``).
@@ -27,7 +27,7 @@ REFINE_MODES = ("icp", "icp-plane")
 _MAX_ITERATIONS = 100       # per stage
 _RELATIVE = 1e-7            # Open3D's stopping rule, relative: fitness and inlier rmse both settle
 _SHRINK = 0.7               # next stage's correspondence distance
-_STOP_RATIO = 2.0           # last stage: distance at most this times the inlier rmse
+_STOP_RATIO = 1.5           # last stage: distance at most this times the inlier rmse
 _MAX_STAGES = 12
 
 

@@ -65,10 +65,10 @@ def test_refine_reaches_1e3_rad_from_four_landmarks(mode):
     assert 3e-3 <= err0 <= 0.1                                # a coarse start, ~1e-2 rad
     res, info, T = refine_icp(A, B, initial, mode=mode, initial_rmse=initial.rmse)
     err = O.rot_error(res.rotation, R_TRUE)
-    # point-to-point between two different samplings stops at ~1.15e-3 rad here (README: refine)
-    assert err <= 1.5e-3 if mode == "icp" else err <= 1e-3, (err0, err, info)
-    assert O.rot_error(T[:3, :3], res.rotation) <= 1e-4      # the final fit is ICP's fixpoint
-    assert info["iterations"] >= len(info["stages"]) >= 2 and 0.5 <= info["fitness"] <= 0.9
+    assert err <= 1e-3, (err0, err, info)
+    # point to point the final fit is ICP's own fixpoint; point to plane the same pairs fitted point to point
+    assert O.rot_error(T[:3, :3], res.rotation) <= (1e-4 if mode == "icp" else 3e-4)
+    assert info["iterations"] >= len(info["stages"]) >= 2 and 0.3 <= info["fitness"] <= 0.9
     assert res.n == info["correspondences"] and res.certified
 
 
