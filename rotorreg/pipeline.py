@@ -19,6 +19,7 @@ from .errors import DegenerateError, FileError, InputError, NonFiniteError, Usag
 from .files import STDOUT, OutputGroup, check_output, check_readable, same_file
 from .registration import DEGENERATE_BELOW, ILL_CONDITIONED_BELOW, Registration, error_statistics, register
 from .transform import Transform, matrix_to_quaternion
+from .trust import CERTIFIED_BELOW
 
 
 @dataclass
@@ -32,6 +33,7 @@ class AlignReport:
     warnings: list = field(default_factory=list)
     #: ``(source, target, P, Q, info)``: the loaded scans and the paired points (see :func:`pair_points`)
     loaded: tuple | None = field(default=None, repr=False)
+    initial: Registration | None = None     # with refine: the alignment of the given pairs, before ICP
 
 
 def check_outputs(inputs: dict, outputs: dict) -> None:
@@ -207,6 +209,19 @@ def add_crs(data: dict, source_crs, target_crs) -> None:
     data["units"] = None if target_crs is None else target_crs.get("units")
 
 
+def trust_warnings(res: Registration, method: str) -> list:
+    """Warnings from a robust breakdown and the optimality certificate (docs/uncertainty.md); empty when neither."""
+    out = []
+    if res.robust is not None and res.robust.get("breakdown"):
+        out.append(f"robust registration broke down: {res.robust['breakdown']} (returned anyway: --allow-degenerate)")
+    if res.certified:
+        return out
+    hint = (" (the paper's Algorithm 1 fails on the rotations with q_w - q_x + q_y - q_z = 0; "
+            "use --method rotor)") if method == "paper" else ""
+    return out + [f"NOT CERTIFIED: the returned rotation is not the least-squares optimum (optimality gap "
+                  f"{res.optimality_gap:.3g} > {CERTIFIED_BELOW:g}){hint}"]
+
+
 def _write_matrix(path, matrix) -> None:
     with open(path, "w", encoding="ascii") as fh:
         for row in np.asarray(matrix):
@@ -224,13 +239,18 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
                 inlier_threshold: float | None = None, rerun_up: str | None = None,
                 rerun_max_points: int | None = None, format: str | None = None, t_max_diff: float = 0.01,
                 t_offset: float = 0.0, precision: str | None = None, ignore_crs: bool = False,
-                stream: bool | None = None, scan: int | None = None, e57_frame: str = "world") -> AlignReport:
+                stream: bool | None = None, scan: int | None = None, e57_frame: str = "world",
+                refine: str | None = None, refine_max_distance: float | None = None) -> AlignReport:
     """Align the scan in ``source`` onto ``target`` and write the requested outputs.
 
     ``format`` reads both inputs as that format (:data:`rotorreg.io.FORMATS`) whatever their suffix.
     Two trajectories pair by timestamp (``t_max_diff``, ``t_offset`` in seconds, as evo's ``--t_max_diff``
     and ``--t_offset``); their report adds the rotational error of the aligned poses (``metrics.rotation_deg``).
     ``precision`` (``"float32"``, ``"float64"``) is the coordinate type of ``aligned``; by default the source's.
+    With ``refine`` (``"icp"`` or ``"icp-plane"``, :mod:`rotorreg.refine`) the alignment of the pairs is only
+    the start: ICP on all points of both files refines it, and the result describes ICP's final
+    correspondence set; ``data["refine"]`` records the initial transform, its metrics and what ICP did.
+
 
     Returns an :class:`AlignReport`. Raises :class:`rotorreg.RotorregError` subclasses (exit codes 1–3);
     on any error no output is created and existing files are untouched.
@@ -253,6 +273,10 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
     scans = scan if isinstance(scan, tuple) else (scan, scan)
     if scan is not None and not any(Path(p).suffix.lower() == ".e57" for p in (source, target)):
         raise UsageError(f"--scan {scan}: applies to E57 files, and neither SOURCE nor TARGET is one")
+    if refine_max_distance is not None and refine is None:
+        raise UsageError("--refine-max-distance needs --refine (icp or icp-plane)")
+    if refine is not None and scale:
+        raise UsageError("--refine estimates a rigid transform; it cannot be combined with --scale")
 
     _check_precision(precision)
     if use_stream(source, target, stream, robust):
@@ -275,9 +299,26 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         raise _degenerate(source, target, exc) from exc
 
     warnings = crs_warnings + _fit_warnings(info["dropped"], res.degeneracy)
+    initial = None
+    if refine is not None:
+        from .refine import refine_icp
+
+        initial = res
+        warnings += [f"initial alignment of the pairs: {w}" for w in trust_warnings(res, method)]
+        res, icp, _ = refine_icp(src.points, tgt.points, initial, mode=refine, max_distance=refine_max_distance,
+                                 initial_rmse=initial.rmse, target_faces=tgt.faces,
+                                 register_options={"method": method, "allow_degenerate": allow_degenerate})
+        if not icp["converged"]:
+            warnings.append(f"ICP did not settle within its iteration cap ({icp['iterations']} iterations)")
+    warnings += trust_warnings(res, method)
+
     T = res.inverse() if invert else res
     data = _report_data(res.to_dict(), T, invert, info["dropped"], (source, src.format, len(src.points)),
                         (target, tgt.format, len(tgt.points)), crs, correspondences, weights)
+    if initial is not None:
+        first = initial.to_dict()
+        data["refine"] = {**icp, "initial": {k: first[k] for k in ("matrix", "rotation", "translation", "quaternion",
+                                                                   "metrics", "diagnostics") if k in first}}
     if src.trajectory is not None and tgt.trajectory is not None:
         si, ti = (np.arange(len(P)) if v is None else v for v in (info["source_index"], info["target_index"]))
         errors = rotation_errors_deg(tgt.trajectory.rotations[ti], src.trajectory.rotations[si], res.rotation)
@@ -285,7 +326,8 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         data["trajectory"] = {"source_format": src.format, "target_format": tgt.format, "pairs": int(len(P)),
                               "source_poses": int(len(src.points)), "target_poses": int(len(tgt.points)),
                               "t_max_diff": t_max_diff, "t_offset": t_offset}
-    report = AlignReport(data=data, result=res, transform=T, warnings=warnings, loaded=(src, tgt, P, Q, info))
+    report = AlignReport(data=data, result=res, transform=T, warnings=warnings, loaded=(src, tgt, P, Q, info),
+                         initial=initial)
     write_outputs(report, src, tgt, P, Q, info, output=output, matrix_out=matrix_out, aligned=aligned,
                   rerun=rerun, inliers_out=inliers_out, rerun_up=rerun_up, rerun_max_points=rerun_max_points,
                   precision=precision)
@@ -421,9 +463,10 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
         if inliers_out is not None:
             with open(group.stage(inliers_out), "w", encoding="ascii") as fh:
                 fh.write("source_index target_index inlier\n")
-                n = len(res.inliers)
+                pairs = report.initial or res           # the inliers among the given pairs
+                n = len(pairs.inliers)
                 si, ti = (np.arange(n) if v is None else v for v in (info["source_index"], info["target_index"]))
-                for i, j, ok in zip(si.tolist(), ti.tolist(), res.inliers.tolist()):
+                for i, j, ok in zip(si.tolist(), ti.tolist(), pairs.inliers.tolist()):
                     fh.write(f"{i} {j} {int(ok)}\n")
         if rerun is not None:
             from .recording import DEFAULT_MAX_POINTS, default_up, log_alignment, open_recording
@@ -432,7 +475,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
             faces_ok = info["identity"]
             notes = [f"{report.data['method']} method: `{src.path}` ({src.format}) → `{tgt.path}` ({tgt.format})"]
             with open_recording(str(tmp)) as rec:
-                log_alignment(rec, P, Q, res, residuals=None,
+                log_alignment(rec, P, Q, res if report.initial is None else report.transform, residuals=None,
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,
                               up=rerun_up or default_up(tgt.format, src.format),

@@ -412,6 +412,14 @@ def _median(r: np.ndarray) -> float:
     return float(part[k]) if n % 2 else float(0.5 * (part[k - 1] + part[k]))
 
 
+def _plain_rms(r: np.ndarray) -> float:
+    """Unweighted root mean square of the 1-D distances ``r``, scaled against overflow."""
+    top = float(r.max())
+    e = math.frexp(top)[1] if top > 0 else 0
+    rs = np.ldexp(r, -e)
+    return float(np.ldexp(math.sqrt(float(np.dot(rs, rs)) / r.size), e))
+
+
 def _squared_distances(P, Q, A, t) -> np.ndarray:
     """``|Q_j + P_j·A − t|²`` for ``(..., N, 3)`` rows (``A = −s·Rᵀ`` gives the residuals of ``T``).
 
@@ -564,9 +572,11 @@ class Registration(Transform):
 
     @classmethod
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
-              centroid_source, centroid_target, source, target, weights, kernel="numpy"):
+              centroid_source, centroid_target, source, target, weights, kernel="numpy", moments=None,
+              has_scale=False):
         self = object.__new__(cls)
         self.kernel = kernel
+        self._moments, self._has_scale, self._trust = moments, has_scale, None
         self.rotation = rotation
         self.translation = translation
         self.scale = scale
@@ -588,7 +598,9 @@ class Registration(Transform):
 
     @property
     def well_determined(self):
-        """True where ``g_H >= 1e-4``: unique and well conditioned."""
+        """True where ``g_H >= 1e-4`` (unique and well conditioned) and a robust fit did not break down."""
+        if self.robust is not None and self.robust.get("breakdown"):
+            return False
         return _at_least(self.degeneracy, ILL_CONDITIONED_BELOW)
 
     def _distances(self, A, t) -> np.ndarray:
@@ -630,6 +642,76 @@ class Registration(Transform):
     def rmse_before(self):
         return self._rms(self._distances(-np.eye(3), np.zeros(3)))
 
+    # --- trust: the optimality certificate and the uncertainty (rotorreg.trust, docs/uncertainty.md) ---
+
+    @property
+    def _fit_moments(self):
+        """The moments of the fit; the compiled fast path keeps none, so they are computed on first use."""
+        if self._moments is None:
+            self._moments = _moments(self._source, self._target, self._weights, centre=True)
+        return self._moments
+
+    def _assessment(self) -> dict:
+        if self._trust is None:
+            from .trust import assess
+
+            m, w = self._fit_moments, self._weights
+            n_used = self.n if w is None else (w > 0).sum(axis=-1)
+            kw = dict(quaternion=self.quaternion, rotation=self.rotation, scale=self.scale,
+                      centroid_source=self.centroid_source, has_scale=self._has_scale)
+            args = (m.b, m.spp, m.sqq, m.total, n_used, m.exp_p, m.exp_q)
+            t = assess(*args, **kw)
+            if not np.all(t["rss_from_moments"]):      # near noise-free: Σ w r² from the residuals
+                r = np.ldexp(self.residuals, -np.asarray(m.exp_q)[..., None])
+                rss = (r * r).sum(axis=-1) if w is None else (w * r * r).sum(axis=-1)
+                t = assess(*args, **kw, rss=rss)
+            self._trust = t
+        return self._trust
+
+    def _scalar(self, v):
+        return v.item() if np.ndim(v) == 0 and hasattr(v, "item") else v
+
+    @property
+    def optimality_gap(self):
+        """``(μ1 − λ(q)) / (μ1 − μ4)`` of Horn's matrix: 0 when the rotation is globally optimal (rotorreg.trust)."""
+        return self._scalar(self._assessment()["gap"])
+
+    @property
+    def certified(self):
+        """True where ``λ(q)·I − N`` is positive semidefinite up to rounding: the rotation is the optimum."""
+        return self._scalar(self._assessment()["certified"])
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(..., 6, 6) first-order covariance of ``(δθ, t)``: ``δθ`` the small-angle rotation error in the
+        target frame (``R_true = exp([δθ]×) R``, radians), ``t`` the translation (data units); isotropic noise
+        estimated from the residuals (docs/uncertainty.md). NaN without residual degrees of freedom."""
+        return self._assessment()["covariance"]
+
+    @property
+    def noise_sigma(self):
+        """The estimated noise standard deviation of a pair of average weight: ``√(Σ w r² / ((3n − 6)·w̄))``
+        (``3n − 7`` with scale; ``w̄`` the mean of the ``n`` non-zero weights, 1 without weights)."""
+        t = self._assessment()
+        w = self._weights
+        mean_w = 1.0 if w is None else np.asarray(self._fit_moments.total) / (w > 0).sum(axis=-1)
+        return self._scalar(np.sqrt(t["sigma2"] / mean_w))
+
+    def uncertainty(self) -> dict | None:
+        """The JSON-ready uncertainty of a single problem: ``covariance`` (6×6), ``rotation_deg`` and
+        ``translation`` 1-σ summaries, ``noise_sigma`` and the convention; None without degrees of freedom
+        or when the rotation is not certified."""
+        from .trust import COVARIANCE_CONVENTION, summarise
+
+        if not self.certified:
+            return None                 # the covariance describes the optimum, which this is not
+        cov = self.covariance
+        out = summarise(cov)
+        if out is None:
+            return None
+        return {"covariance": cov.tolist(), **out, "noise_sigma": float(self.noise_sigma),
+                "convention": COVARIANCE_CONVENTION}
+
     def to_dict(self) -> dict:
         """:meth:`Transform.to_dict` plus centroids, metrics and diagnostics (single problems)."""
         d = super().to_dict()
@@ -637,18 +719,30 @@ class Registration(Transform):
         d["centroid_source"] = np.asarray(self.centroid_source).tolist()
         d["centroid_target"] = np.asarray(self.centroid_target).tolist()
         stats = error_statistics(r)
+        weighted = self._weights is not None
+        kind = "weighted" if weighted else "unweighted"
         d["metrics"] = {
             "n": int(self.n),
             "rmse_before": self.rmse_before,
             "rmse": self.rmse,
             **{k: stats[k] for k in ("mean", "median", "std", "min", "max", "sse")},
+            "weighted": weighted,
+            "weighting": {"rmse": kind, "rmse_before": kind, **dict.fromkeys(
+                ("mean", "median", "std", "min", "max", "sse"), "unweighted")},
         }
+        if weighted:
+            d["metrics"]["weights"] = "robust" if self.robust is not None else "pairs"
+            d["metrics"]["rmse_unweighted"] = _plain_rms(r)
+            d["metrics"]["rmse_before_unweighted"] = _plain_rms(self._distances(-np.eye(3), np.zeros(3)))
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),
             "well_determined": bool(self.well_determined),
             "iterations": int(self.iterations),
             "kernel": self.kernel,
+            "optimality_gap": float(self.optimality_gap),
+            "certified": bool(self.certified),
         }
+        d["uncertainty"] = self.uncertainty()
         d["method"] = self.method
         if self.robust is not None:
             d["robust"] = dict(self.robust)
@@ -734,13 +828,26 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
         def fit(weights):
             return _register_arrays(P, Q, weights, scale, method)
 
-        res, inliers, threshold, iterations = robust_fit(fit, w, kernel=robust, inlier_threshold=inlier_threshold,
-                                                         shape=P.shape)
+        def minimal(Ps, Qs):
+            r = _register_arrays(Ps, Qs, None, scale, "rotor")
+            return r.rotation, r.translation, np.asarray(r.degeneracy) >= ILL_CONDITIONED_BELOW
+
+        res, inliers, threshold, iterations, info = robust_fit(
+            fit, w, kernel=robust, inlier_threshold=inlier_threshold, shape=P.shape, minimal=minimal, points=(P, Q))
         _check_degeneracy(res.degeneracy, allow_degenerate, P[inliers], None if w is None else w[inliers], True,
                           centred=True)
+        if info["breakdown"] is not None and not allow_degenerate:
+            reason = f"robust registration broke down: {info['breakdown']}"
+            err = DegenerateError(f"{reason}; pass allow_degenerate=True to get the result anyway",
+                                  degeneracy=float(res.degeneracy))
+            err.reason = reason
+            raise err
+        n_used = int(P.shape[0] if w is None else (w > 0).sum())
         res.inliers = inliers
-        res.robust = {"kernel": robust, "threshold": threshold, "iterations": int(iterations),
-                      "inliers": int(inliers.sum())}
+        res.robust = {"kernel": robust, "threshold": threshold, "threshold_given": inlier_threshold is not None,
+                      "iterations": int(iterations), "inliers": int(inliers.sum()),
+                      "inlier_fraction": float(inliers.sum()) / max(n_used, 1),
+                      "hypotheses": info["hypotheses"], "breakdown": info["breakdown"]}
         return res
     if inlier_threshold is not None:
         raise InputError("`inlier_threshold` needs `robust` (one of 'huber', 'cauchy', 'tls')")
@@ -762,7 +869,8 @@ def _register_fast(source, target, scale, allow_degenerate):
         return None
     R, t, s, q, gap, iterations, cp, cq = out[:8]
     return Registration._make(R, t, s, q, degeneracy=gap, iterations=iterations, method="rotor", centroid_source=cp,
-                              centroid_target=cq, source=source, target=target, weights=None, kernel="compiled")
+                              centroid_target=cq, source=source, target=target, weights=None, kernel="compiled",
+                              has_scale=scale)
 
 
 def _register_arrays(P, Q, w, scale, method) -> Registration:
@@ -790,6 +898,6 @@ def _register_arrays(P, Q, w, scale, method) -> Registration:
     return Registration._make(
         R, t, s, _quaternion_array(q, single),
         degeneracy=gap, iterations=iterations, method=method,
-        centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w,
+        centroid_source=cp, centroid_target=cq, source=P, target=Q, weights=w, moments=m, has_scale=scale,
         kernel=_kernel.kernel_name(),
     )

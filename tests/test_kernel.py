@@ -294,7 +294,9 @@ def test_fast_path_matches_the_general_path(use):
         assert _angle(fast.rotation, slow.rotation) <= 1e-15
         assert fast.scale == pytest.approx(slow.scale, rel=1e-15)
         assert np.allclose(fast.translation, slow.translation, rtol=0, atol=1e-13)
-        assert fast.to_dict()["metrics"] == pytest.approx(slow.to_dict()["metrics"], rel=1e-9, abs=1e-14)
+        numbers = ("n", "rmse_before", "rmse", "mean", "median", "std", "min", "max", "sse")
+        mf, ms = fast.to_dict()["metrics"], slow.to_dict()["metrics"]
+        assert {k: mf[k] for k in numbers} == pytest.approx({k: ms[k] for k in numbers}, rel=1e-9, abs=1e-14)
     big = rng.standard_normal((40, 7))
     views = [(big[::2, 1:4], big[1::2, 4:7]), (np.asfortranarray(P), np.asfortranarray(Q)),
              (P.astype(">f8"), Q.astype(">f8")), (P.astype(np.float32), Q.astype(np.float32))]
