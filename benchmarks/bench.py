@@ -493,29 +493,29 @@ def run_benchmarks(quick=False, only="all", echo=print):
     except Exception:  # noqa: BLE001
         pass
     echo("")
-    if only in ("register", "all"):
-        bench_register(echo, quick)
-    if only in ("batch", "all"):
-        bench_batch(echo, quick)
-    if only in ("robust", "all"):
-        bench_robust(echo, quick)
-        bench_robust_90(echo, quick)
-    if only in ("trust", "all"):
-        bench_trust(echo, quick)
-    if only in ("cli", "all"):
-        bench_cli(echo, quick)
-    if only in ("batch-files", "all"):
-        from bench_batch import bench_batch_files, bench_batch_recording
-
-        bench_batch_files(echo, quick)
-        bench_batch_recording(echo, quick)
-    if only in ("files", "all"):
-        from bench_files import bench_files
-
-        bench_files(echo, quick)
+    for name, runs in TABLES.items():
+        if only in (name, "all"):
+            for run in runs:
+                run()(echo, quick)
 
 
-TABLES = ("register", "batch", "robust", "trust", "cli", "batch-files", "files", "all")
+def _from(module, name):
+    """A benchmark of a sibling module, imported only when its table runs."""
+    return lambda: getattr(__import__(module), name)
+
+
+#: The benchmark tables, by the name `--only` takes; each a list of functions (echo, quick).
+TABLES = {
+    "register": [lambda: bench_register],
+    "batch": [lambda: bench_batch],
+    "robust": [lambda: bench_robust, lambda: bench_robust_90],
+    "trust": [lambda: bench_trust],
+    "cli": [lambda: bench_cli],
+    "batch-files": [_from("bench_batch", "bench_batch_files"), _from("bench_batch", "bench_batch_recording")],
+    "files": [_from("bench_files", "bench_files")],
+}
+
+
 
 
 def main(argv=None) -> int:
@@ -523,7 +523,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer sizes and repetitions (a smoke run)")
-    parser.add_argument("--only", choices=TABLES, default="all", help="which table to measure")
+    parser.add_argument("--only", choices=(*TABLES, "all"), default="all", help="which table to measure")
     args = parser.parse_args(argv)
     try:
         import scipy  # noqa: F401 - the peers of the benchmark
