@@ -1190,3 +1190,25 @@ def test_a_gltf_whose_buffer_is_a_fifo_is_refused_at_once(tmp_path):
     (tmp_path / "m.gltf").write_text(json.dumps(doc))
     with pytest.raises(FileError, match="does not exist"):
         rio.load(tmp_path / "m.gltf")
+
+
+def test_an_obj_face_of_millions_of_indices_parses_in_bounded_memory(tmp_path):
+    """Guards amplification: one OBJ face line of 30M indices (60 MB) reached 3.4 GiB (a Python string and
+    int per index). A 3M-index polygon now loads with the same faces, in a fresh process."""
+    import subprocess
+    import sys
+
+    n = 3_000_000
+    path = tmp_path / "big.obj"
+    with open(path, "w") as fh:
+        for i in range(10):
+            fh.write(f"v {i} {i * i} {i * i * i}\n")
+        fh.write("f " + " ".join(str(1 + i % 10) for i in range(n)) + "\n")
+    code = ("import resource, sys, numpy as np; from rotorreg import io; g = io.load(sys.argv[1]); "
+            "f = g.faces; ok = f.shape == (%d, 3) and (f[:, 0] == 0).all() and (f[:, 1] == np.arange(1, %d) %% 10).all(); "
+            "print(bool(ok), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)" % (n - 2, n - 1))
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
+                         timeout=300).stdout.split()
+    assert out[0] == "True"
+    faces_mib = (n - 2) * 3 * 8 / 2**20
+    assert float(out[1]) < 120 + 6 * faces_mib, f"peak {out[1]} MiB for {faces_mib:.0f} MiB of faces"

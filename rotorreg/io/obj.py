@@ -10,6 +10,28 @@ from ..errors import FileError
 from ..files import read_bytes as _read_bytes
 from ._common import _check_rows, _fan, _format_floats, _index, _preview, _raise_not_a_number, _splice_rows, _text_lines
 
+#: Face lines longer than this (characters) with plain indices are parsed by numpy, not token by token: a
+#: polygon of 30 million indices would otherwise hold a Python string and int per index (gigabytes).
+_LONG_FACE = 1 << 16
+
+
+def _long_face(p: Path, no: int, line: str) -> np.ndarray:
+    """The 1-based indices of one long ``f`` line of plain positive integers, checked token for token."""
+    body = line.lstrip()[1:]
+    b = np.frombuffer(body.encode("ascii", "replace"), dtype=np.uint8)
+    space = (b == 32) | (b == 9) | (b == 13)
+    digit = (b >= 48) & (b <= 57)
+    if not (space | digit).all():
+        bad = int(np.argmax(~(space | digit)))
+        raise FileError(p, f"line {no}: face vertex {_preview(body[max(bad - 8, 0):bad + 8])} is not an integer index")
+    tokens = int(np.count_nonzero(digit[1:] & space[:-1])) + int(bool(digit[0])) if len(b) else 0
+    idx = np.fromstring(body, dtype=np.int64, sep=" ") if tokens else np.empty(0, np.int64)
+    if len(idx) != tokens:
+        raise FileError(p, f"line {no}: expected {tokens} face indices, could read {len(idx)}")
+    if tokens and idx.min() == 0:
+        raise FileError(p, f"line {no}: face index 0 (OBJ indices start at 1)")
+    return idx
+
 
 def _load_obj(p: Path):
     raw = _read_bytes(p)
@@ -18,7 +40,11 @@ def _load_obj(p: Path):
     for no, line in enumerate(lines, 1):
         if not line or line[0] not in "vf \t":
             continue
-        parts = line.split("#", 1)[0].split()
+        if len(line) > _LONG_FACE and line.lstrip().startswith("f ") and "/" not in line and "-" not in line \
+                and "#" not in line:
+            parts = ["f"]     # the long-face path below reads the indices without a string per index
+        else:
+            parts = line.split("#", 1)[0].split()
         if not parts:
             continue
         key = parts[0]
@@ -29,6 +55,11 @@ def _load_obj(p: Path):
                 )
             verts.append(parts[1:4])
             vlines.append(no)
+        elif key == "f" and len(line) > _LONG_FACE and "/" not in line and "-" not in line and "#" not in line:
+            idx = _long_face(p, no, line)       # one polygon of very many plain indices: at numpy's speed
+            if len(idx) < 3:
+                raise FileError(p, f"line {no}: face with {len(idx)} vertices, expected >= 3")
+            polys.append(idx - 1)
         elif key == "f":
             idx = []
             for tok in parts[1:]:
