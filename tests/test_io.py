@@ -1153,6 +1153,14 @@ def test_weight_npy_shape(tmp_path):
     assert_file_error(e, path, "(3, 2)")
 
 
+# The peak resident size of this process in MiB, from VmHWM: unlike ru_maxrss it starts anew at exec, so a
+# child of a large pytest process does not report its parent's peak as its own.
+_PEAK = ("def peak():\n"
+         "    for line in open('/proc/self/status'):\n"
+         "        if line.startswith('VmHWM:'):\n"
+         "            return int(line.split()[1]) / 1024\n")
+
+
 def test_a_large_correspondence_file_parses_in_bounded_memory(tmp_path):
     """Guards amplification: a 5M-pair correspondence text took 2 GiB and 39 s (a Python object per
     field). 2M pairs now load with peak memory within a small multiple of the arrays they hold
@@ -1164,11 +1172,10 @@ def test_a_large_correspondence_file_parses_in_bounded_memory(tmp_path):
     idx = np.arange(n)
     path = tmp_path / "pairs.txt"
     np.savetxt(path, np.c_[idx, idx[::-1], np.ones(n)], fmt=["%d", "%d", "%.1f"], header="source target weight")
-    code = ("import resource, sys, numpy as np; from rotorreg import io; "
-            "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
+    code = (_PEAK + "import sys, numpy as np; from rotorreg import io; import rotorreg.io.pairs; base = peak(); "
             f"s, t, w = io.load_correspondences(sys.argv[1], {n}, {n}); "
             "ok = (s == np.arange(len(s))).all() and (t == s[::-1]).all() and (w == 1).all(); "
-            "print(len(s), bool(ok), (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)")
+            "print(len(s), bool(ok), peak() - base)")
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
                          timeout=300).stdout.split()
     arrays_mib = 3 * n * 8 / 2**20
@@ -1194,21 +1201,22 @@ def test_a_gltf_whose_buffer_is_a_fifo_is_refused_at_once(tmp_path):
 
 def test_an_obj_face_of_millions_of_indices_parses_in_bounded_memory(tmp_path):
     """Guards amplification: one OBJ face line of 30M indices (60 MB) reached 3.4 GiB (a Python string and
-    int per index). A 3M-index polygon now loads with the same faces, in a fresh process."""
+    int per index). A 3M-index polygon over 200k vertices now loads with the right faces, its peak growth
+    within 8x its triangles (measured: 433 MiB, against 731 MiB token by token), in a fresh process."""
     import subprocess
     import sys
 
-    n = 3_000_000
+    n, m = 3_000_000, 200_000
     path = tmp_path / "big.obj"
     with open(path, "w") as fh:
-        for i in range(10):
-            fh.write(f"v {i} {i * i} {i * i * i}\n")
-        fh.write("f " + " ".join(str(1 + i % 10) for i in range(n)) + "\n")
-    code = ("import resource, sys, numpy as np; from rotorreg import io; g = io.load(sys.argv[1]); "
-            "f = g.faces; ok = f.shape == (%d, 3) and (f[:, 0] == 0).all() and (f[:, 1] == np.arange(1, %d) %% 10).all(); "
-            "print(bool(ok), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)" % (n - 2, n - 1))
+        fh.write("".join(f"v {i} {i % 7} {i % 11}\n" for i in range(m)))
+        fh.write("f " + " ".join(str(1 + (i * 7919) % m) for i in range(n)) + "\n")
+    code = (_PEAK + "import sys, numpy as np; from rotorreg import io; import rotorreg.io.obj; "
+            "base = peak(); g = io.load(sys.argv[1]); f = g.faces; "
+            "ok = f.shape == (%d, 3) and (f[:, 0] == 0).all() and (f[:, 1] == np.arange(1, %d) * 7919 %% %d).all(); "
+            "print(bool(ok), peak() - base)" % (n - 2, n - 1, m))
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
                          timeout=300).stdout.split()
     assert out[0] == "True"
     faces_mib = (n - 2) * 3 * 8 / 2**20
-    assert float(out[1]) < 120 + 6 * faces_mib, f"peak {out[1]} MiB for {faces_mib:.0f} MiB of faces"
+    assert float(out[1]) < 8 * faces_mib, f"peak grew by {out[1]} MiB for {faces_mib:.0f} MiB of faces"
