@@ -112,9 +112,6 @@ ESTIMATION_OPTIONS = [
     (("--ignore-crs",), dict(is_flag=True, help="Align files that declare different coordinate reference "
                                                 "systems (LAS/LAZ, E57) anyway.")),
 ]
-#: The keyword names of those options, as rotorreg.align_files takes them.
-ESTIMATION_KEYS = ("scale", "method", "invert", "drop_invalid", "allow_degenerate", "robust", "inlier_threshold",
-                   "file_format", "t_max_diff", "t_offset", "precision", "ignore_crs")
 
 
 def estimation_options(fn):

@@ -190,16 +190,6 @@ def _load_ply(p: Path):
     return points, faces
 
 
-def _element_size(el) -> int | None:
-    """Bytes per row of a binary PLY element read by plyfile, or None if it has variable-length lists."""
-    size = 0
-    for prop in el.properties:
-        if hasattr(prop, "len_dtype"):
-            return None
-        size += np.dtype(prop.val_dtype).itemsize
-    return size
-
-
 def _check_ply_size(p: Path, data) -> None:
     """The body must hold what the header declares, no more: trailing rows or bytes are an error."""
     raw_size = p.stat().st_size
