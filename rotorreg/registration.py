@@ -38,6 +38,7 @@ _SMALL_N = 20_000       # up to here one (N, 7) Gram product is fastest
 _CHUNK = 16384          # rows per chunk in the large-N pass (two 384 KiB buffers)
 _HUGE = 2.0**900        # sums of squares outside [_TINY, _HUGE] are recomputed on rescaled data
 _TINY = 2.0**-900
+_SAFE_LOW, _SAFE_HIGH = 2.0**-400, 2.0**400  # distances whose squares (and their sums) need no rescaling
 
 
 # --- validation ----------------------------------------------------------------------------------
@@ -414,10 +415,16 @@ def _median(r: np.ndarray) -> float:
 
 def _plain_rms(r: np.ndarray) -> float:
     """Unweighted root mean square of the 1-D distances ``r``, scaled against overflow."""
-    top = float(r.max())
+    top = float(r.max()) if r.size else 0.0
+    if _SAFE_LOW < top < _SAFE_HIGH:                # squares neither overflow nor lose digits: no scaled copy
+        return math.sqrt(float(np.einsum("i,i->", r, r)) / r.size)   # not BLAS: its threads spin
     e = math.frexp(top)[1] if top > 0 else 0
     rs = np.ldexp(r, -e)
-    return float(np.ldexp(math.sqrt(float(np.dot(rs, rs)) / r.size), e))
+    return float(np.ldexp(math.sqrt(float(np.einsum("i,i->", rs, rs)) / r.size), e))
+
+
+def _plain_f64(a: np.ndarray) -> bool:
+    return a.dtype == np.float64 and a.flags.c_contiguous and a.dtype.isnative
 
 
 def _squared_distances(P, Q, A, t) -> np.ndarray:
@@ -587,7 +594,7 @@ class Registration(Transform):
         self.centroid_source = centroid_source
         self.centroid_target = centroid_target
         self._source, self._target, self._weights = source, target, weights
-        self._residuals = None
+        self._residuals = self._before = None
         self.inliers = None
         self.robust = None
         return self
@@ -606,10 +613,20 @@ class Registration(Transform):
     def _distances(self, A, t) -> np.ndarray:
         """``|target − (source·(−A) + t)|`` per pair, without overflow: squares of coordinates beyond
         ~1e154 overflow, so such data are scaled by a power of two first (exact) and the result back."""
-        with np.errstate(over="ignore", invalid="ignore"):
-            d2 = _squared_distances(self._source, self._target, A, t)
-        if np.isfinite(d2).all() and not (d2 > _HUGE).any():
-            return np.sqrt(d2)
+        P, Q = self._source, self._target
+        ck = _kernel.compiled()
+        if ck is not None and P.ndim == 2 and _plain_f64(P) and _plain_f64(Q):
+            r = np.empty(len(P))                            # one compiled pass (residuals.c)
+            top = ck.distances(P, Q, np.ascontiguousarray(A, dtype=np.float64),
+                               np.ascontiguousarray(t, dtype=np.float64), r)
+            if math.isfinite(top) and top <= _HUGE:
+                return r
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                d2 = _squared_distances(P, Q, A, t)
+            top = float(d2.max()) if d2.size else 0.0     # NaN propagates: one reduction checks both
+            if math.isfinite(top) and top <= _HUGE:
+                return np.sqrt(d2, out=d2)
         top = max(float(np.abs(self._source).max()), float(np.abs(self._target).max()), float(np.abs(t).max()))
         e = math.frexp(top)[1]
         d2 = _squared_distances(np.ldexp(self._source, -e), np.ldexp(self._target, -e), A, np.ldexp(t, -e))
@@ -624,6 +641,8 @@ class Registration(Transform):
 
     def _rms(self, r):
         """Root mean square (weighted by the weights, if given) of distances ``r``, scaled against overflow."""
+        if r.ndim == 1 and self._weights is None:
+            return _plain_rms(r)
         top = r.max(axis=-1, keepdims=True)
         e = np.frexp(np.where(top > 0, top, 1.0))[1]
         rs = np.ldexp(r, -e)
@@ -639,8 +658,15 @@ class Registration(Transform):
         return self._rms(self.residuals)
 
     @property
+    def _residuals_before(self) -> np.ndarray:
+        """``|target − source|`` per pair (kept: the weighted report states it twice)."""
+        if self._before is None:
+            self._before = self._distances(-np.eye(3), np.zeros(3))
+        return self._before
+
+    @property
     def rmse_before(self):
-        return self._rms(self._distances(-np.eye(3), np.zeros(3)))
+        return self._rms(self._residuals_before)
 
     # --- trust: the optimality certificate and the uncertainty (rotorreg.trust, docs/uncertainty.md) ---
 
@@ -733,7 +759,7 @@ class Registration(Transform):
         if weighted:
             d["metrics"]["weights"] = "robust" if self.robust is not None else "pairs"
             d["metrics"]["rmse_unweighted"] = _plain_rms(r)
-            d["metrics"]["rmse_before_unweighted"] = _plain_rms(self._distances(-np.eye(3), np.zeros(3)))
+            d["metrics"]["rmse_before_unweighted"] = _plain_rms(self._residuals_before)
         d["diagnostics"] = {
             "degeneracy": float(self.degeneracy),
             "well_determined": bool(self.well_determined),
@@ -758,14 +784,18 @@ def error_statistics(e) -> dict:
     """
     e = np.asarray(e, dtype=np.float64)
     top = float(np.max(e)) if len(e) else 0.0
-    k = math.frexp(top)[1] if top > 0 and math.isfinite(top) else 0
-    s = np.ldexp(e, -k)
-    sq = s * s
+    if _SAFE_LOW < top < _SAFE_HIGH:                # no rescaled copy needed
+        k, s = 0, e
+    else:
+        k = math.frexp(top)[1] if top > 0 and math.isfinite(top) else 0
+        s = np.ldexp(e, -k)
     with np.errstate(over="ignore"):
-        sse = math.ldexp(float(np.sum(sq)), 2 * k) if k < 512 else math.inf
-    return {"rmse": math.ldexp(math.sqrt(float(np.mean(sq))), k), "mean": math.ldexp(float(np.mean(s)), k),
+        ss = float(np.einsum("i,i->", s, s))
+        sse = math.ldexp(ss, 2 * k) if k < 512 else math.inf
+    n = len(e)
+    return {"rmse": math.ldexp(math.sqrt(ss / n), k) if n else math.nan, "mean": math.ldexp(float(np.mean(s)), k),
             "median": _median(e), "std": math.ldexp(float(np.std(s)), k), "min": float(np.min(e)),
-            "max": float(np.max(e)), "sse": sse if math.isfinite(sse) else None}
+            "max": top, "sse": sse if math.isfinite(sse) else None}
 
 
 def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None, *, scale: bool = False,

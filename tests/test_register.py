@@ -712,3 +712,31 @@ def test_metrics_of_huge_coordinates_are_finite_and_strict_json(scale):
     json.loads(json.dumps(d, allow_nan=False), parse_constant=refuse)
     for key in ("rmse_before", "rmse", "max", "median"):
         assert d["metrics"][key] == pytest.approx(small[key] * scale, rel=1e-9), key
+
+
+@pytest.mark.skipif(rotorreg.kernel.kernel_name() != "compiled", reason="the compiled kernel is not built")
+@pytest.mark.parametrize("n", [4, 70_000])
+def test_compiled_residual_pass_matches_the_numpy_reference(n):
+    """The report's residuals (one compiled pass, residuals.c) agree with the numpy reference to a few ulp of
+    the largest distance, at every N, and both report a NaN input the same way (the metrics then rescale)."""
+    from rotorreg import kernel as K
+
+    rng = np.random.default_rng(n)
+    P, Q = rng.normal(size=(n, 3)) * 1e3, rng.normal(size=(n, 3)) * 1e3 + 5
+    res = register(P, Q)
+    compiled = res.residuals
+    before = K.kernel_name()
+    try:
+        K.select("numpy")
+        ref = register(P, Q).residuals
+    finally:
+        K.select(before)
+    assert compiled.shape == ref.shape == (n,)
+    assert np.max(np.abs(compiled - ref)) <= 8 * np.finfo(float).eps * ref.max()
+    assert res.rmse == pytest.approx(math.sqrt(np.mean(ref**2)), rel=1e-14)
+    out = np.empty(n)
+    A, t = np.eye(3), np.zeros(3)
+    P[n // 2, 1] = np.nan
+    assert math.isnan(K.compiled().distances(P, Q, A, t, out))
+    with pytest.raises(ValueError, match="P must be"):
+        K.compiled().distances(P[:, :2].copy(), Q, A, t, out)

@@ -342,7 +342,9 @@ def test_streamed_with_correspondences_weights_and_small_chunks(tmp_path):
     ref = register(P[pairs[:, 0]], Q[pairs[:, 1]], w)
     assert np.abs(fit.transform.matrix - ref.matrix).max() < 1e-9
     assert fit.data["metrics"]["rmse"] == pytest.approx(ref.rmse, rel=1e-9)
-    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)), rel=1e-12)
+    # residuals of UTM-sized coordinates carry rounding of eps·|q| (~1e-9 here) whichever pass computes them
+    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)),
+                                                          abs=4 * np.finfo(float).eps * np.abs(Q).max())
 
 
 def test_streamed_nan_rows_are_an_error_or_dropped(tmp_path):

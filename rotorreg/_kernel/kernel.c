@@ -776,6 +776,7 @@ static PyMethodDef methods[] = {
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},
+    {"distances", py_distances, METH_VARARGS, distances_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -28,6 +28,12 @@ void problem_moments_avx2(const problem_t *pr, int centre, moments_t *m);
 /* Threads for `work` points: 1 below a size worth sharing, else up to the cores (kernel.c). */
 int thread_count(kidx_t work);
 
+/* The report's residual pass (residuals.c): a method of the module, declared here for kernel.c's table. */
+#ifdef Py_PYTHON_H
+extern const char distances_doc[];
+PyObject *py_distances(PyObject *self, PyObject *args);
+#endif
+
 #define KERNEL_BLOCK 256
 #define MAX_THREADS 8
 
