@@ -27,8 +27,7 @@ from .results import (
     BatchSummary,
     ResultsWriter,
     Tally,
-    check_pair_outputs,
-    check_results_against_pairs,
+    check_batch_paths,
     check_results_path,
     read_done,
 )
@@ -133,8 +132,7 @@ def run(manifest, results, *, engine="local", jobs=None, scheduler=None, client=
     if rerun is not None:
         _check_recording_path(os.fspath(rerun), manifest, results)
     pairs = read_manifest(manifest)
-    check_results_against_pairs(results, pairs)
-    check_pair_outputs(pairs, manifest, results, None if rerun is None else os.fspath(rerun))
+    check_batch_paths(pairs, manifest, results, None if rerun is None else os.fspath(rerun))
     if not resume and not force and os.path.isfile(results) and os.path.getsize(results) > 0:
         raise UsageError(f"--output {results}: exists and is not empty; --resume continues it, --force replaces it")
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 
 from ..errors import FileError, UsageError
 from ..files import _fsync_dir, same_file
-from .manifest import INPUT_FIELDS, OUTPUT_FIELDS, PATH_FIELDS, one_line
+from .manifest import INPUT_FIELDS, OUTPUT_FIELDS, one_line
 
 __all__ = ["BatchSummary", "BatchInterrupted", "ResultsWriter", "Tally", "check_results_path",
-           "check_results_against_pairs", "read_done"]
+           "check_batch_paths", "read_done"]
 
 _SYNC_EVERY = 16            # fsync the results after this many records...
 _SYNC_SECONDS = 1.0         # ...or this many seconds, whichever comes first
@@ -152,32 +152,6 @@ def check_results_path(results, manifest):
         raise UsageError(f"--output {results}: is the manifest; rotorreg never writes over an input")
 
 
-def check_results_against_pairs(results, pairs):
-    """Refuse (``UsageError``) a results path that is an input or output file of a pair (links followed)."""
-    real = os.path.realpath(results)
-    try:
-        st = os.stat(results)
-    except OSError:
-        st = None
-    hardlinked = st is not None and st.st_nlink > 1
-    for pair in pairs:
-        for name in PATH_FIELDS:
-            p = pair[name]
-            if p is None:
-                continue
-            same = os.path.realpath(p) == real
-            if not same and hardlinked:
-                try:
-                    ps = os.stat(p)
-                    same = (ps.st_dev, ps.st_ino) == (st.st_dev, st.st_ino)
-                except OSError:
-                    pass
-            if same:
-                kind = "input" if name in INPUT_FIELDS else "output"
-                raise UsageError(f"--output {results}: is the {name} {kind} of pair {pair['id']!r} "
-                                 f"(manifest line {pair['line']}); the results need a file of their own")
-
-
 #: The longest line a results file of ours can have (a record is a few KiB).
 MAX_RECORD_BYTES = 16 << 20
 
@@ -218,33 +192,44 @@ def _identity(path):
     return keys
 
 
-def check_pair_outputs(pairs, manifest, results, recording=None):
-    """Refuse (``UsageError``), before any pair runs, a manifest whose outputs clash: an output of a pair
-    that is an input of any pair, the manifest, the results file, the batch recording, or another output.
-    Paths are compared with links followed (and by inode for hard links)."""
+def check_batch_paths(pairs, manifest, results, recording=None):
+    """Refuse (``UsageError``), before any pair runs, a batch whose outputs clash with its inputs or each other.
+
+    One table of what names a file (links followed, hard links by inode): the inputs (the manifest and every
+    input of every pair) first, then each output in turn — the results file, the batch recording, every
+    output of every pair — refused when it names a file already in the table (an input, or an earlier output).
+    """
     owners = {}
-    for label, path in (("the manifest", manifest), ("the results file", results),
-                        ("the batch recording", recording)):
-        if path is not None:
-            for key in _identity(path):
-                owners.setdefault(key, label)
+
+    def claim(path, label):
+        keys = _identity(path)
+        clash = next((owners[k] for k in keys if k in owners), None)
+        for key in keys:
+            owners.setdefault(key, label)
+        return clash
+
+    claim(manifest, "the manifest")
     for pair in pairs:
         for name in INPUT_FIELDS:
             if pair[name] is not None:
-                for key in _identity(pair[name]):
-                    owners.setdefault(key, f"the {name} input of pair {pair['id']!r} (manifest line {pair['line']})")
+                claim(pair[name], f"the {name} input of pair {pair['id']!r} (manifest line {pair['line']})")
+    clash = claim(results, "the results file")
+    if clash is not None:
+        raise UsageError(f"--output {results}: is {clash}; the results need a file of their own")
+    if recording is not None:
+        clash = claim(recording, "the batch recording")
+        if clash is not None:
+            raise UsageError(f"--rerun {recording}: is {clash}; give the recording its own file")
     for pair in pairs:
         for name in OUTPUT_FIELDS:
             if pair[name] is None:
                 continue
-            keys = _identity(pair[name])
-            clash = next((owners[k] for k in keys if k in owners), None)
+            what = "output" if name == "output" else f"{name} output"
+            label = f"the {what} of pair {pair['id']!r} (manifest line {pair['line']})"
+            clash = claim(pair[name], label)
             if clash is not None:
-                raise UsageError(f"{pair[name]}: the {name} output of pair {pair['id']!r} (manifest line "
-                                 f"{pair['line']}) is {clash}; rotorreg never writes over an input or "
+                raise UsageError(f"{pair[name]}: {label} is {clash}; rotorreg never writes over an input or "
                                  f"twice to one file")
-            for key in keys:
-                owners[key] = f"the {name} output of pair {pair['id']!r} (manifest line {pair['line']})"
 
 
 def read_done(results):
