@@ -14,6 +14,8 @@ from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
 from ._common import NORMAL_NAMES, _format_floats, _parse_rows, _preview, _require, _splice_rows, _xyz_columns
 
+#: The numeric types a PCD field may have (PCL's ``TYPE`` letter to its ``SIZE`` in bytes).
+_PCD_TYPES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT",
              "POINTS", "DATA")  # fmt: skip
 
@@ -69,6 +71,16 @@ def _pcd_header(p: Path, raw: bytes):
             f"bad PCD header: {len(fields)} FIELDS but {len(out['size'])} SIZE, "
             f"{len(out['type'])} TYPE and {len(out['count'])} COUNT entries",
         )
+    for name, kind, size, count in zip(fields, out["type"], out["size"], out["count"]):
+        if size not in _PCD_TYPES.get(kind, ()) or count < 1:
+            raise FileError(
+                p,
+                f"bad PCD header: field {name!r} has TYPE {_preview(kind)} SIZE {size} COUNT {count}; expected TYPE F "
+                f"with SIZE 4 or 8, or I/U with SIZE 1, 2, 4 or 8, and a COUNT of at least 1",
+            )
+    if min(out["width"], out["height"], out["points"]) < 0:
+        raise FileError(p, f"bad PCD header: negative WIDTH {out['width']}, HEIGHT {out['height']} or POINTS "
+                           f"{out['points']}")
     if out["points"] != out["width"] * out["height"]:
         raise FileError(
             p,
