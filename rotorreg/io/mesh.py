@@ -36,6 +36,8 @@ def _flatten_scene(scene):
         if not isinstance(geom, (trimesh.Trimesh, trimesh.PointCloud)):
             continue  # paths, cameras: no points to align
         v = np.asarray(geom.vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"the geometry {gname!r} has vertices of shape {v.shape}, expected (n, 3)")
         if not np.array_equal(matrix, np.eye(4)):
             with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf points stay so
                 v = v @ matrix[:3, :3].T + matrix[:3, 3]
@@ -178,12 +180,152 @@ def _sniff_gltf(p: Path, binary: bool):
                 pos += 8 + struct.unpack("<I", chunk[:4])[0]
         if pos != size:
             raise FileError(p, f"GLB chunks end at byte {pos}, the file holds {size} bytes")
+        _check_glb_document(p, size)
     if not binary and not head.lstrip().startswith(b"{"):
         raise FileError(
             p, f"not a glTF file: expected JSON text starting with '{{', found {_preview(head[:12])}"
         )
     if not binary:
         _check_gltf_uris(p)
+
+
+_GLTF_COMPONENTS = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_GLTF_TYPES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def _check_glb_document(p: Path, size: int) -> None:
+    """Read a GLB's JSON chunk (and the length of its BIN chunk) and check the document's layout."""
+    with open(p, "rb") as fh:
+        fh.seek(12)
+        length, kind = struct.unpack("<I4s", fh.read(8))
+        if kind != b"JSON":
+            raise FileError(p, f"GLB: the first chunk is {_preview(kind)}, expected 'JSON'")
+        raw = fh.read(length)
+        binary = None
+        if 20 + length + 8 <= size:
+            fh.seek(20 + length)
+            blen, bkind = struct.unpack("<I4s", fh.read(8))
+            binary = blen if bkind == b"BIN\0" else None
+    try:
+        doc = json.loads(raw)
+    except (ValueError, RecursionError) as exc:
+        raise FileError(p, f"GLB: its JSON chunk is not valid JSON ({_preview(str(exc))})") from None
+    _check_gltf_layout(p, doc, _buffer_sizes(p, doc, binary))
+
+
+def _buffer_sizes(p: Path, doc, binary) -> dict:
+    """Buffer index to the bytes really there: the GLB's BIN chunk (``binary``) for a buffer without a URI,
+    the decoded length of a data: URI, the size of a regular file beside the glTF."""
+    import os
+    from urllib.parse import unquote
+
+    sizes = {}
+    buffers = doc.get("buffers") if isinstance(doc, dict) else None
+    for i, b in enumerate(buffers if isinstance(buffers, list) else []):
+        uri = b.get("uri") if isinstance(b, dict) else None
+        if uri is None:
+            if binary is not None and i == 0:
+                sizes[i] = binary
+        elif isinstance(uri, str) and uri.startswith("data:"):
+            payload = uri.partition(",")[2]
+            if ";base64" in uri.partition(",")[0]:
+                sizes[i] = len(payload) * 3 // 4 - len(payload) + len(payload.rstrip("="))
+        elif isinstance(uri, str):
+            ref = p.parent / unquote(uri)
+            if ref.is_file():
+                sizes[i] = os.path.getsize(ref)
+    return sizes
+
+
+def _gltf_int(p, where, value, low=0):
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise FileError(p, f"glTF {where} is {_preview(repr(value))}, expected an integer of at least {low}")
+    return value
+
+
+def _check_gltf_layout(p: Path, doc, sizes: dict) -> None:
+    """Check what trimesh trusts in a glTF document: every buffer view inside its buffer (``sizes``: buffer
+    index to the bytes really there, where known), every accessor inside its view, known component types and
+    element types, POSITION a VEC3, indices integer scalars (a multiple of 3 for triangles), and a buffer-less
+    accessor (zeros trimesh would allocate) no larger than 64 times the file."""
+    if not isinstance(doc, dict):
+        raise FileError(p, "not a glTF file: the JSON is not an object")
+    lists = {}
+    for key in ("buffers", "bufferViews", "accessors", "meshes"):
+        value = doc.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise FileError(p, f"glTF {key!r} is not a list of objects")
+        lists[key] = value
+    buffers = []
+    for i, b in enumerate(lists["buffers"]):
+        n = _gltf_int(p, f"buffers[{i}].byteLength", b.get("byteLength"), 1)
+        if i in sizes and sizes[i] < n:
+            raise FileError(p, f"glTF buffers[{i}] declares {n} bytes, the file holds {sizes[i]}")
+        buffers.append(n)
+    views = []
+    for i, v in enumerate(lists["bufferViews"]):
+        where = f"bufferViews[{i}]"
+        b = _gltf_int(p, f"{where}.buffer", v.get("buffer"))
+        start = _gltf_int(p, f"{where}.byteOffset", v.get("byteOffset", 0))
+        n = _gltf_int(p, f"{where}.byteLength", v.get("byteLength"), 1)
+        stride = _gltf_int(p, f"{where}.byteStride", v.get("byteStride", 0)) if "byteStride" in v else None
+        if b >= len(buffers) or start + n > buffers[b]:
+            raise FileError(p, f"glTF {where} (bytes {start}..{start + n}) lies outside its buffer {b}"
+                               f"{'' if b >= len(buffers) else f' of {buffers[b]} bytes'}")
+        if stride is not None and not 4 <= stride <= 252:
+            raise FileError(p, f"glTF {where}.byteStride is {stride}, expected 4 to 252")
+        views.append((n, stride))
+    limit = 64 * p.stat().st_size + (1 << 20)
+    accessors = []
+    for i, a in enumerate(lists["accessors"]):
+        where = f"accessors[{i}]"
+        component, kind = a.get("componentType"), a.get("type")
+        if component not in _GLTF_COMPONENTS or kind not in _GLTF_TYPES:
+            raise FileError(p, f"glTF {where}: componentType {_preview(repr(component))} and type "
+                               f"{_preview(repr(kind))}, expected one of {sorted(_GLTF_COMPONENTS)} and of "
+                               f"{', '.join(_GLTF_TYPES)}")
+        count = _gltf_int(p, f"{where}.count", a.get("count"), 1)
+        item = _GLTF_COMPONENTS[component] * _GLTF_TYPES[kind]
+        if "bufferView" in a:
+            j = _gltf_int(p, f"{where}.bufferView", a.get("bufferView"))
+            start = _gltf_int(p, f"{where}.byteOffset", a.get("byteOffset", 0))
+            if j >= len(views):
+                raise FileError(p, f"glTF {where} names bufferViews[{j}], the file has {len(views)}")
+            n, stride = views[j]
+            need = start + (count - 1) * (stride or item) + item
+            if need > n:
+                raise FileError(p, f"glTF {where}: {count} {kind} items need {need} bytes of bufferViews[{j}], "
+                                   f"which holds {n}")
+        elif count * item > limit:
+            raise FileError(p, f"glTF {where}: {count} {kind} items without a buffer view ({count * item} bytes) "
+                               f"in a file of {p.stat().st_size} bytes")
+        accessors.append((kind, component, count))
+    for i, mesh in enumerate(lists["meshes"]):
+        prims = mesh.get("primitives", [])
+        if not isinstance(prims, list) or not all(isinstance(q, dict) for q in prims):
+            raise FileError(p, f"glTF meshes[{i}].primitives is not a list of objects")
+        for k, prim in enumerate(prims):
+            where = f"meshes[{i}].primitives[{k}]"
+            attributes = prim.get("attributes", {})
+            if not isinstance(attributes, dict):
+                raise FileError(p, f"glTF {where}.attributes is not an object")
+            for name, j in attributes.items():
+                if _gltf_int(p, f"{where}.attributes.{name}", j) >= len(accessors):
+                    raise FileError(p, f"glTF {where}.attributes.{name} names accessors[{j}], the file has "
+                                       f"{len(accessors)}")
+            if "POSITION" in attributes and accessors[attributes["POSITION"]][0] != "VEC3":
+                raise FileError(p, f"glTF {where}: POSITION is a {accessors[attributes['POSITION']][0]} accessor, "
+                                   f"expected VEC3")
+            if "indices" in prim:
+                j = _gltf_int(p, f"{where}.indices", prim["indices"])
+                if j >= len(accessors):
+                    raise FileError(p, f"glTF {where}.indices names accessors[{j}], the file has {len(accessors)}")
+                kind, component, count = accessors[j]
+                if kind != "SCALAR" or component not in (5121, 5123, 5125):
+                    raise FileError(p, f"glTF {where}: indices are a {kind} accessor of componentType {component}, "
+                                       f"expected unsigned integer SCALARs")
+                if prim.get("mode", 4) == 4 and count % 3:
+                    raise FileError(p, f"glTF {where}: {count} triangle indices, not a multiple of 3")
 
 
 def _check_gltf_uris(p: Path) -> None:
@@ -213,6 +355,7 @@ def _check_gltf_uris(p: Path) -> None:
                 raise FileError(p, f"{kind}[{i}] names {uri!r}, which does not exist beside the file")
             if not ref.is_file() or not os.access(ref, os.R_OK):
                 raise FileError(p, f"{kind}[{i}] names {uri!r}, which is not a readable regular file")
+    _check_gltf_layout(p, doc, _buffer_sizes(p, doc, None))
 
 
 def _trimesh_loader(file_type: str):
