@@ -50,7 +50,7 @@ def _laspy():
     return laspy
 
 
-def _check_laz_chunk_table(p: Path) -> None:
+def _check_laz_chunk_table(p: Path) -> int | None:
     """Refuse a LAZ file whose chunk table declares more chunks than the file could hold: lazrs would try to
     allocate a table of that size and abort the process (out of memory) instead of raising."""
     import struct
@@ -59,7 +59,7 @@ def _check_laz_chunk_table(p: Path) -> None:
     with open(p, "rb") as fh:
         head = fh.read(375)
         if len(head) < 227 or head[:4] != b"LASF" or not head[104] & 0x80:    # not LAZ: nothing to check
-            return
+            return None
         offset = struct.unpack_from("<I", head, 96)[0]
         fh.seek(offset)
         raw = fh.read(8)
@@ -76,6 +76,120 @@ def _check_laz_chunk_table(p: Path) -> None:
         version, chunks = struct.unpack("<II", fh.read(8))
     if chunks > size:
         raise FileError(p, f"corrupt LAZ: the chunk table declares {chunks} chunks in a file of {size} bytes")
+    return chunks
+
+
+#: Bytes of a point record of each point format (ASPRS LAS 1.4 R15, tables 7–17); extra bytes may follow.
+_RECORD_SIZES = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)
+_HEADER_SIZES = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
+_LAZ_CHUNK_BUFFER = 1 << 26
+
+
+def _check_las_header(p: Path) -> None:
+    """Refuse a LAS/LAZ file whose header contradicts the file before laspy reads it.
+
+    laspy trusts the header: a VLR count of 2³¹ keeps it reading empty VLRs for minutes, a point count
+    beyond the file makes the reader allocate for it, and lazrs aborts the process (out of memory) on a
+    chunk size whose buffer (chunk size × record length) does not fit. Checked here, from the bytes: the
+    version (1.0–1.4) and header size, the point format (0–10) and a record length of at least its size,
+    finite non-zero scales, the offset to the point data within the file, every VLR between the header
+    and the points, every EVLR within the file, the point count × record length within the file (LAS),
+    and for LAZ the chunk table (:func:`_check_laz_chunk_table`) against the point count and chunk size.
+    """
+    import struct
+
+    size = p.stat().st_size
+    with open(p, "rb") as fh:
+        head = fh.read(375)
+        if len(head) < 227 or head[:4] != b"LASF":
+            return                              # laspy's own message: not a LAS file, or truncated
+        major, minor = head[24], head[25]
+        if major != 1 or minor not in _HEADER_SIZES:
+            raise FileError(p, f"unsupported LAS version {major}.{minor}, expected 1.0 to 1.4")
+        header_size, offset, n_vlrs, fmt_byte, record = struct.unpack_from("<HIIBH", head, 94)
+        need = _HEADER_SIZES[minor]
+        if not need <= header_size <= offset <= size:
+            raise FileError(p, f"corrupt LAS header: header size {header_size} (at least {need} for LAS 1.{minor}) "
+                               f"and offset to the point data {offset} must be in order within the file "
+                               f"({size} bytes)")
+        fmt = fmt_byte & 0x3F
+        compressed = fmt_byte & 0xC0 == 0x80
+        if fmt >= len(_RECORD_SIZES):
+            raise FileError(p, f"unknown point format {fmt}, expected 0 to {len(_RECORD_SIZES) - 1}")
+        if record < _RECORD_SIZES[fmt]:
+            raise FileError(p, f"corrupt LAS header: point records of {record} bytes, point format {fmt} "
+                               f"needs at least {_RECORD_SIZES[fmt]}")
+        scales = struct.unpack_from("<3d", head, 131)
+        offsets = struct.unpack_from("<3d", head, 155)
+        if not all(math.isfinite(s) and s != 0 for s in scales) or not all(map(math.isfinite, offsets)):
+            raise FileError(p, f"corrupt LAS header: scales {scales} and offsets {offsets} must be finite, "
+                               f"the scales non-zero")
+        count = struct.unpack_from("<I", head, 107)[0]
+        if minor >= 4:
+            count = struct.unpack_from("<Q", head, 247)[0]
+        if n_vlrs * 54 > offset - header_size:
+            raise FileError(p, f"corrupt LAS header: {n_vlrs} VLRs of at least 54 bytes each cannot fit in the "
+                               f"{offset - header_size} bytes between the header and the point data")
+        _vlr_table(fh, p)
+        points_end = size
+        if minor >= 4:
+            first, n_evlrs = struct.unpack_from("<QI", head, 235)
+            if n_evlrs:
+                if not offset <= first <= size or n_evlrs * 60 > size - first:
+                    raise FileError(p, f"corrupt LAS header: {n_evlrs} EVLRs from offset {first} cannot fit in "
+                                       f"the file ({size} bytes, point data from {offset})")
+                pos = first
+                for i in range(n_evlrs):
+                    fh.seek(pos + 20)
+                    length = struct.unpack("<Q", fh.read(8))[0]
+                    pos += 60 + length
+                    if pos > size:
+                        raise FileError(p, f"corrupt EVLR {i}: its {length} bytes run past the end of the file "
+                                           f"({size} bytes)")
+                points_end = first
+    if not compressed:
+        if count * record > points_end - offset:
+            raise FileError(p, f"truncated or corrupt LAS: the header declares {count} point records of {record} "
+                               f"bytes, the file holds {max(points_end - offset, 0) // record}")
+        return
+    chunks = _check_laz_chunk_table(p)
+    laszip = _laszip_vlr(p)
+    if laszip is None:
+        return                                  # laspy's own message: no LASzip record
+    chunk_size, items = laszip
+    if sum(items) != record or not items:
+        raise FileError(p, f"corrupt LAZ: the LASzip record's {len(items)} items hold {sum(items)} bytes per point, "
+                           f"the header's point records {record}")
+    if chunks is None or chunk_size == 0xFFFFFFFF:                            # variable-size chunks
+        return
+    if chunk_size == 0 or count and chunks != -(-count // chunk_size):
+        raise FileError(p, f"corrupt LAZ: {count} points in chunks of {chunk_size} make "
+                           f"{-(-count // chunk_size) if chunk_size else 'no'} chunks, the chunk table holds {chunks}")
+    if chunk_size > count and chunk_size * record > _LAZ_CHUNK_BUFFER:
+        raise FileError(p, f"corrupt LAZ: a chunk size of {chunk_size} points for {count} points (the decoder "
+                           f"would allocate {chunk_size * record} bytes)")
+
+
+def _laszip_vlr(p: Path):
+    """``(chunk size, [item sizes])`` of the ``laszip encoded`` VLR (record 22204), or None where there is none."""
+    import struct
+
+    with open(p, "rb") as fh:
+        for user, record, pos, length in _vlr_table(fh):
+            if user == b"laszip encoded" and record == 22204 and length >= 34:
+                fh.seek(pos)
+                raw = fh.read(length)
+                chunk_size = struct.unpack_from("<I", raw, 12)[0]
+                n = struct.unpack_from("<H", raw, 32)[0]
+                if 34 + 6 * n > len(raw):
+                    raise FileError(p, f"corrupt LAZ: the LASzip record declares {n} items in {length} bytes")
+                return chunk_size, [struct.unpack_from("<H", raw, 34 + 6 * i + 2)[0] for i in range(n)]
+    return None
+
+
+def _is_panic(exc: BaseException) -> bool:
+    """A Rust panic of lazrs, raised through pyo3 as a ``PanicException`` (a BaseException, not an Exception)."""
+    return type(exc).__name__ == "PanicException"
 
 
 def _laz_backends(laspy) -> tuple:
@@ -115,12 +229,14 @@ class LasChunks:
     def __init__(self, path):
         laspy = _laspy()
         self.path = p = Path(os.fspath(path))
-        _check_laz_chunk_table(p)
+        _check_las_header(p)
         try:
             # lazrs where installed: laspy falls back from a backend that fails to the next, and laszip's C++
             # decoder crashes the process (SIGSEGV) on a corrupt chunk that lazrs reports as an error
             self._reader = laspy.open(p, laz_backend=_laz_backends(laspy))
-        except Exception as exc:
+        except BaseException as exc:
+            if not isinstance(exc, Exception) and not _is_panic(exc):
+                raise
             raise _lib_error(p, "not a readable LAS/LAZ file", exc) from exc
         h = self.header = self._reader.header
         self.count = int(h.point_count)
@@ -157,7 +273,9 @@ class LasChunks:
             n = min(size, self.count - done)
             try:
                 rec = self._reader.read_points(n)
-            except Exception as exc:
+            except BaseException as exc:
+                if not isinstance(exc, Exception) and not _is_panic(exc):
+                    raise
                 raise _lib_error(self.path, f"cannot read point records {done}..{done + n - 1} "
                                             f"(corrupt or truncated data)", exc) from exc
             if len(rec) != n:
