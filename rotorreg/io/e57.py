@@ -106,8 +106,40 @@ def _check_frame(frame):
         raise UsageError(f"E57 frame must be one of {', '.join(FRAMES)}, got {frame!r}")
 
 
-def _pose(header):
-    """``(R (3, 3), t (3,))`` of a scan's pose (identity where the file gives none)."""
+def _record_bits(node, libe57, get_node) -> int:
+    """Bits a record of a compressed vector's prototype takes at least (its bitpack codec, ASTM E2807 §9.6):
+    32/64 per float, ``ceil(log2(max - min + 1))`` per integer or scaled integer; strings count 0."""
+    if isinstance(node, libe57.FloatNode):
+        return 64 if node.precision() == libe57.FloatPrecision.E57_DOUBLE else 32
+    if isinstance(node, (libe57.IntegerNode, libe57.ScaledIntegerNode)):
+        span = int(node.maximum()) - int(node.minimum())
+        return max(span, 0).bit_length()
+    if isinstance(node, (libe57.StructureNode, libe57.VectorNode)):
+        return sum(_record_bits(get_node(node, i), libe57, get_node) for i in range(node.childCount()))
+    return 0
+
+
+def _check_scan_size(p: Path, header, index: int, n: int) -> None:
+    """Refuse a scan whose declared point count cannot be in the file, before buffers of that size are made:
+    libE57 trusts ``recordCount``, and the read allocates for it (a count of 10¹² in a 3 KiB file)."""
+    from pye57 import libe57
+    from pye57.utils import get_node
+
+    try:
+        proto = libe57.StructureNode(header.points.prototype())
+        bits = _record_bits(proto, libe57, get_node)
+    except Exception as exc:
+        raise FileError(p, f"scan {index}: unreadable point prototype: {_one_line(exc)}") from exc
+    size = p.stat().st_size
+    if bits and n * bits > 8 * size:
+        raise FileError(p, f"scan {index} declares {n} points of {bits} bits each ({n * bits // 8} bytes); the file "
+                           f"holds {size} bytes")
+    if not bits and n > 64 * size:
+        raise FileError(p, f"scan {index} declares {n} points of constant fields in a file of {size} bytes")
+
+
+def _pose(header, p="E57 file"):
+    """``(R (3, 3), t (3,))`` of a scan's pose (identity where the file gives none); ``p`` names the file."""
     from ..transform import rotation_entries
 
     if not header.has_pose():
@@ -118,10 +150,15 @@ def _pose(header):
     if node.isDefined("rotation"):
         rot = node["rotation"]
         q = np.array([rot[c].value() for c in "wxyz"], dtype=np.float64)
-        q /= np.linalg.norm(q)
+        big = float(np.max(np.abs(q))) if np.isfinite(q).all() else 0.0
+        if not 0 < big < np.inf:
+            raise FileError(p, f"the pose's rotation quaternion {q.tolist()} is not a finite, non-zero quaternion")
+        q /= big * np.linalg.norm(q / big)      # scaled first: no overflow for entries near 1e308
     if node.isDefined("translation"):
         tr = node["translation"]
         t = np.array([tr[c].value() for c in "xyz"], dtype=np.float64)
+        if not np.isfinite(t).all():
+            raise FileError(p, f"the pose's translation {t.tolist()} is not finite")
     return np.array(rotation_entries(*q)).reshape(3, 3), t
 
 
@@ -136,6 +173,7 @@ def load_e57(p: Path, *, scan=None, frame="world"):
         n = header.point_count
         if n == 0:
             raise FileError(p, f"scan {index} holds no points")
+        _check_scan_size(p, header, index, n)
         if {"cartesianX", "cartesianY", "cartesianZ"} <= fields:
             names, state = ["cartesianX", "cartesianY", "cartesianZ"], "cartesianInvalidState"
         elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= fields:
@@ -164,7 +202,7 @@ def load_e57(p: Path, *, scan=None, frame="world"):
         if state in data:
             pts[np.asarray(data[state]) != 0] = np.nan
         if frame == "world":
-            R, t = _pose(header)
+            R, t = _pose(header, p)
             pts = pts @ R.T + t
         return pts, None
     finally:
@@ -275,7 +313,7 @@ def write_moved(source_path, out_path, transform, *, scan=None, frame="world") -
     try:
         index = _pick(src_p, e57, scan)
         points = int(e57.get_header(index).point_count)
-        R0, t0 = _pose(e57.get_header(index))
+        R0, t0 = _pose(e57.get_header(index), src_p)
         pose = Transform(R0, t0)
         new = transform.compose(pose) if frame == "world" else pose.compose(transform)
         src_imf = e57.image_file
