@@ -464,3 +464,58 @@ def test_values_beyond_float_range_are_reported_without_python_warnings(tmp_path
     (tmp_path / "m.txt").write_text("0 -1 0 1\n1 0 0 2\n0 0 1 3\n0 0 0 1\n")
     proc = run("apply", tmp_path / "m.txt", ply, tmp_path / "o.ply")
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+# --- raw reader errors: each a file built here, through the real executable ----------------------------
+
+def _pcd(data: str, size="4 4 4", kind="F", body=b""):
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE {size}\nTYPE {kind} {kind} {kind}\nCOUNT 1 1 1\n"
+            f"WIDTH 20\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 20\nDATA {data}\n")
+    return head.encode() + body
+
+
+def _glb(accessors, views=None, buffer_length=240, primitive=None):
+    import struct
+
+    pos = np.random.default_rng(0).normal(size=(20, 3)).astype("<f4").tobytes()
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+           "meshes": [{"primitives": [primitive or {"attributes": {"POSITION": 0}, "mode": 0}]}],
+           "accessors": accessors, "bufferViews": views or [{"buffer": 0, "byteLength": len(pos)}],
+           "buffers": [{"byteLength": buffer_length}]}
+    j = json.dumps(doc).encode()
+    j += b" " * (-len(j) % 4)
+    body = struct.pack("<I4s", len(j), b"JSON") + j + struct.pack("<I4s", len(pos), b"BIN\0") + pos
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+_VEC3 = {"bufferView": 0, "componentType": 5126, "count": 20, "type": "VEC3"}
+RAW_READER_CASES = [
+    # the issue's three: a PCD compressed size cut off (TypeError), an unknown PCD type (KeyError), a glTF count
+    ("compressed-size-missing.pcd", _pcd("binary_compressed", body=b"\x05\x00"), "compressed data block is missing"),
+    ("compressed-size-beyond.pcd", _pcd("binary_compressed", body=b"\xe8\x03\x00\x00\xf0\x00\x00\x00" + b"\0" * 10),
+     "expected 1000 compressed bytes"),
+    ("float3.pcd", _pcd("binary", size="3 3 3", body=b"\0" * 180), "TYPE 'F' SIZE 3"),
+    ("unsigned3.pcd", _pcd("ascii", size="3 3 3", kind="U", body=b"1 2 3\n" * 20), "TYPE 'U' SIZE 3"),
+    ("count-beyond-view.glb", _glb([dict(_VEC3, count=200)]), "200 VEC3 items need 2400 bytes"),
+    ("view-beyond-buffer.glb", _glb([_VEC3], views=[{"buffer": 0, "byteLength": 10000}], buffer_length=10000),
+     "declares 10000 bytes, the file holds 240"),
+    ("position-vec2.glb", _glb([dict(_VEC3, type="VEC2")]), "POSITION is a VEC2 accessor"),
+    ("indices-7.glb", _glb([_VEC3, {"bufferView": 0, "componentType": 5125, "count": 7, "type": "SCALAR"}],
+                           primitive={"attributes": {"POSITION": 0}, "indices": 1}), "7 triangle indices"),
+    ("zeros-1e10.glb", _glb([_VEC3, {"componentType": 5126, "count": 10**10, "type": "MAT4"}]),
+     "10000000000 MAT4 items without a buffer view"),
+]
+
+
+@pytest.mark.parametrize("name, data, words", RAW_READER_CASES, ids=[c[0] for c in RAW_READER_CASES])
+def test_raw_reader_errors_become_one_line_errors_naming_the_file(tmp_path, name, data, words):
+    """Guards the raw library errors of the issue: "TypeError: object of type 'NoneType' has no len()" (PCD
+    compressed size), "KeyError: ('F', 3)" (PCD), "AssertionError" (glTF count), and the glTF cases found with
+    them (an "internal error: ValueError" for a VEC2 POSITION; a MemoryError for 10^10 buffer-less zeros)."""
+    bad = tmp_path / name
+    bad.write_bytes(data)
+    io.save(tmp_path / "t.ply", np.random.default_rng(0).normal(size=(20, 3)))
+    proc = run("align", bad, tmp_path / "t.ply", "--json")
+    assert_one_line_error(proc, 1, str(bad), words)
+    for raw in ("TypeError", "KeyError", "AssertionError", "ValueError", "MemoryError", "internal error"):
+        assert raw not in proc.stderr, proc.stderr

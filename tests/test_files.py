@@ -233,3 +233,27 @@ def test_a_symlink_loop_or_a_path_through_a_file_is_a_usage_error(pair, tmp_path
     assert "internal error" not in proc.stderr
     proc = run("align", *pair, "-o", pair[0] / "x.json")
     assert proc.returncode == 2 and "Not a directory" in proc.stderr
+
+
+# --- batch: one table of every path -------------------------------------------------------------
+
+@pytest.mark.parametrize("clash", ["recording-is-a-weights-input", "results-hard-linked-to-a-source"])
+def test_batch_outputs_outside_the_manifest_never_name_an_input(pair, tmp_path, clash):
+    """Guards the batch's own outputs: a --rerun recording named like a pair's weights file overwrote it
+    (exit 0); a results file hard-linked to a pair's source is refused like the source itself."""
+    a, b = pair
+    weights = tmp_path / "w.rrd"
+    weights.write_text("1\n" * 200)
+    (tmp_path / "m.csv").write_text(f"id,source,target,weights\np,{a},{b},{weights}\n")
+    args = ["batch", tmp_path / "m.csv", "-o", tmp_path / "r.jsonl", "--force"]
+    if clash == "recording-is-a-weights-input":
+        args += ["--rerun", weights]
+        words = f"--rerun {weights}: is the weights input of pair 'p' (manifest line 2)"
+    else:
+        os.link(a, tmp_path / "r.jsonl")
+        words = "is the source input of pair 'p' (manifest line 2); the results need a file of their own"
+    sums = {p.name: _digest(p) for p in tmp_path.iterdir()}
+    proc = run(*args)
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
+    assert {p.name: _digest(p) for p in tmp_path.iterdir()} == sums and not _leftovers(tmp_path)
