@@ -15,7 +15,7 @@ from pathlib import Path
 from .errors import FileError
 
 __all__ = ["OutputGroup", "atomic_output", "check_output", "check_readable", "read_bytes", "resolve_output",
-           "same_file", "one_line", "STDOUT"]
+           "own_descriptor", "same_file", "one_line", "STDOUT"]
 
 
 def one_line(exc: BaseException, limit: int = 240) -> str:
@@ -83,11 +83,37 @@ _NAME_MAX = 255
 _COPY_CHUNK = 1 << 20
 
 
+def own_descriptor(path) -> int | None:
+    """The file descriptor of this process that ``path`` names through links (``/dev/stdout``,
+    ``/dev/fd/N``, ``/proc/self/fd/N``), or None. Such a path is written to that descriptor itself:
+    its target may be a pipe (whose link text ``pipe:[N]`` is no path) or a file the shell opened,
+    which a rename would take away from it."""
+    import re
+
+    own = rf"/(?:proc/(?:self|thread-self|{os.getpid()})/fd|dev/fd)/(\d+)"
+    p = os.path.abspath(os.fspath(path))
+    for _ in range(40):
+        m = re.fullmatch(own, p)
+        if m:
+            return int(m.group(1))
+        if not os.path.islink(p):
+            return None
+        try:
+            p = os.path.normpath(os.path.join(os.path.dirname(p), os.readlink(p)))
+        except OSError:
+            return None
+    return None
+
+
 def resolve_output(path) -> Path:
     """Where writing ``path`` really goes: links followed to their final target (a dangling link to
-    the file it names), so that a link is written through and never replaced. ``-`` stays ``-``."""
+    the file it names), so that a link is written through and never replaced. ``-`` stays ``-``; a
+    path naming one of this process's descriptors (:func:`own_descriptor`) becomes ``/dev/fd/N``."""
     if os.fspath(path) == STDOUT:
         return Path(STDOUT)
+    fd = own_descriptor(path)
+    if fd is not None:
+        return Path(f"/dev/fd/{fd}")
     try:
         return Path(os.path.realpath(os.fspath(path), strict=False))
     except OSError as exc:      # pragma: no cover - realpath is not strict; kept for odd file systems
@@ -96,7 +122,7 @@ def resolve_output(path) -> Path:
 
 def is_regular_destination(real: Path) -> bool:
     """True when writing ``real`` creates or replaces a regular file (False for ``-``, devices, FIFOs)."""
-    if str(real) == STDOUT:
+    if str(real) == STDOUT or own_descriptor(real) is not None:
         return False
     try:
         st = os.stat(real)
@@ -115,6 +141,16 @@ def check_output(path, what: str | None = None) -> None:
     label = what or os.fspath(path)
     real = resolve_output(path)
     if str(real) == STDOUT:
+        return
+    fd = own_descriptor(real)
+    if fd is not None:
+        try:
+            import fcntl
+
+            if fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_ACCMODE == os.O_RDONLY:
+                raise FileError(label, f"names this process's file descriptor {fd}, which is not open for writing")
+        except OSError:
+            raise FileError(label, f"names this process's file descriptor {fd}, which is not open") from None
         return
     if len(real.name.encode()) > _NAME_MAX:
         raise FileError(label, f"the file name is longer than {_NAME_MAX} bytes")
@@ -175,11 +211,13 @@ class _Staged:
 def _copy_to(tmp: Path, path, real: Path) -> None:
     """Stream the staged bytes into a non-regular destination (standard output, a device, a FIFO)."""
     try:
-        if str(real) == STDOUT:
+        own = 1 if str(real) == STDOUT else own_descriptor(real)
+        if own is not None:
             import sys
 
             sys.stdout.flush()
-            fd, close = 1, False
+            sys.stderr.flush()
+            fd, close = own, False
         else:
             # O_NONBLOCK: a FIFO without a reader fails at once (ENXIO) instead of blocking forever
             fd = os.open(real, os.O_WRONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))

@@ -257,3 +257,81 @@ def test_batch_outputs_outside_the_manifest_never_name_an_input(pair, tmp_path, 
     assert proc.returncode == 2, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and words in proc.stderr, proc.stderr
     assert {p.name: _digest(p) for p in tmp_path.iterdir()} == sums and not _leftovers(tmp_path)
+
+
+# --- kinds of the issue not pinned above -----------------------------------------------------------
+
+@root_only
+@pytest.mark.parametrize("option", ["--matrix-out", "--inliers-out"])
+def test_a_full_device_for_the_matrix_or_inliers_is_an_error_naming_it(pair, tmp_path, option):
+    """Guards disk full on --matrix-out / --inliers-out: an "internal error" that named no file."""
+    dev = _full(tmp_path / "full")
+    proc = run("align", *pair, "--robust", "tls", "-o", tmp_path / "t.json", option, dev)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(dev) in lines[0] and "No space left" in lines[0], proc.stderr
+    assert "internal error" not in proc.stderr and not (tmp_path / "t.json").exists()
+    assert stat.S_ISCHR(os.stat(dev).st_mode) and not _leftovers(tmp_path)
+
+
+def test_a_link_to_the_standard_output_is_written_to_and_stays_a_link(pair, tmp_path):
+    """Guards `--matrix-out /dev/stdout`: it printed nothing and replaced the link. The link here is the
+    test's own (to /proc/self/fd/1, as /dev/stdout is), never the system's."""
+    link = tmp_path / "stdout"
+    link.symlink_to("/proc/self/fd/1")
+    proc = run("align", *pair, "--matrix-out", link)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert "rotation" in proc.stdout                      # the summary printed to the same pipe is kept
+    first = next(i for i, line in enumerate(lines) if line.startswith(("0.", "-0.", "1 ", "-1")))
+    matrix = np.loadtxt(lines[first:first + 4])
+    assert matrix.shape == (4, 4) and np.allclose(matrix[3], [0, 0, 0, 1])
+    assert link.is_symlink() and os.readlink(link) == "/proc/self/fd/1" and not _leftovers(tmp_path)
+    out = tmp_path / "out.txt"                            # stdout a file the shell opened: appended to, not replaced
+    with open(out, "w") as fh:
+        assert subprocess.run([EXE, "align", *map(str, pair), "--matrix-out", str(link)], stdout=fh,
+                              stderr=subprocess.PIPE, env=dict(os.environ, CI="1"), timeout=300).returncode == 0
+    text = out.read_text()
+    def numbers(line):
+        try:
+            return len([float(v) for v in line.split()]) == 4
+        except ValueError:
+            return False
+
+    assert "rotation" in text and sum(map(numbers, text.splitlines())) == 4, text
+
+
+def test_sigterm_during_apply_cleans_up(tmp_path):
+    """Guards SIGTERM in `apply` (the issue: align, apply and batch): exit 143, no temporary file, no output."""
+    P = np.random.default_rng(2).normal(size=(600_000, 3))
+    src = tmp_path / "s.npy"
+    np.save(src, P)
+    (tmp_path / "t.txt").write_text("0 -1 0 1\n1 0 0 2\n0 0 1 3\n0 0 0 1\n")
+    sums = (_digest(src), _digest(tmp_path / "t.txt"))
+    proc = subprocess.Popen([EXE, "apply", str(tmp_path / "t.txt"), str(src), str(tmp_path / "o.xyz")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, CI="1"))
+    deadline = time.monotonic() + 120
+    while not _leftovers(tmp_path) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    if proc.poll() is not None:
+        pytest.fail(f"apply ended (rc {proc.returncode}) before its output was staged")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143 and "stopped by SIGTERM" in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.npy", "t.txt"] and not _leftovers(tmp_path)
+    assert (_digest(src), _digest(tmp_path / "t.txt")) == sums
+
+
+def test_an_existing_results_file_is_not_replaced_without_force(pair, tmp_path):
+    """Guards a second batch on the same -o silently truncating the first's records."""
+    a, b = pair
+    (tmp_path / "m.csv").write_text(f"id,source,target\np,{a},{b}\n")
+    results = tmp_path / "r.jsonl"
+    results.write_text('{"id": "old", "status": "ok"}\n')
+    before = _digest(results)
+    proc = run("batch", tmp_path / "m.csv", "-o", results)
+    assert proc.returncode == 2 and "exists and is not empty" in proc.stderr and "--force" in proc.stderr
+    assert _digest(results) == before
+    proc = run("batch", tmp_path / "m.csv", "-o", results, "--force")
+    assert proc.returncode == 0, proc.stderr
+    assert [json.loads(line)["id"] for line in results.read_text().splitlines()] == ["p"]
