@@ -88,13 +88,17 @@ LAS_CASES = [
     ("laz-chunk-size-1.6e9", ".laz", lambda d: _patch(d, _las_header(d)[0] + 54 + 12, "I", 1609337231),
      "chunk size of 1609337231"),
     ("laz-no-items", ".laz", lambda d: _patch(d, _las_header(d)[0] + 54 + 32, "H", 0), "0 items"),
+    ("laz-compressor-1", ".laz", lambda d: _patch(d, _las_header(d)[0] + 54, "H", 1), "LASzip compressor 1"),
+    ("laz-layer-of-3.7GB", ".laz", lambda d: _patch(d, _las_header(d)[1] + 8 + 30 + 4, "I", 3779264512),
+     "chunk 0 declares 50 points in layers of"),
 ]
 
 
 @pytest.mark.parametrize("name, suffix, patch, words", LAS_CASES, ids=[c[0] for c in LAS_CASES])
 def test_corrupt_las_headers_are_one_line_errors_not_hangs_or_aborts(tmp_path, name, suffix, patch, words):
     """Guards mutated LAS/LAZ headers that kept laspy reading VLRs for minutes, made it allocate for points
-    the file does not hold, or made lazrs abort the process (a chunk buffer of 54 GB, a zero item size)."""
+    the file does not hold, or made lazrs abort the process (a chunk buffer of 54 GB, a zero item size, a
+    layer size of 3.7 GB at the start of a chunk, a LAS 1.4 item read with the pointwise compressor)."""
     import numpy as np
 
     from rotorreg import io

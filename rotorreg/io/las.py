@@ -156,11 +156,25 @@ def _check_las_header(p: Path) -> None:
     laszip = _laszip_vlr(p)
     if laszip is None:
         return                                  # laspy's own message: no LASzip record
-    chunk_size, items = laszip
-    if sum(items) != record or not items:
-        raise FileError(p, f"corrupt LAZ: the LASzip record's {len(items)} items hold {sum(items)} bytes per point, "
+    compressor, chunk_size, items = laszip
+    sizes = [size for _, size, _ in items]
+    if sum(sizes) != record or not items:
+        raise FileError(p, f"corrupt LAZ: the LASzip record's {len(items)} items hold {sum(sizes)} bytes per point, "
                            f"the header's point records {record}")
-    if chunks is None or chunk_size == 0xFFFFFFFF:                            # variable-size chunks
+    for kind, item_size, version in items:
+        known = _LAZ_ITEMS.get(kind)
+        if known is None or known[0] not in (None, item_size) or version not in known[1]:
+            raise FileError(p, f"corrupt LAZ: unknown LASzip item (type {kind}, {item_size} bytes, version {version})")
+    layered = all(kind >= 10 for kind, _, _ in items)
+    if layered != (compressor == 3) or compressor not in (1, 2, 3):
+        raise FileError(p, f"corrupt LAZ: LASzip compressor {compressor} for items of types "
+                           f"{sorted({k for k, _, _ in items})} (LAS 1.4 items take the layered compressor 3, "
+                           f"the others 1 or 2)")
+    if chunks is not None and chunk_size == 0xFFFFFFFF:                       # variable-size chunks
+        if layered:
+            _check_laz_layers(p, offset, record, items, chunk_size)
+        return
+    if chunks is None:
         return
     if chunk_size == 0 or count and chunks != -(-count // chunk_size):
         raise FileError(p, f"corrupt LAZ: {count} points in chunks of {chunk_size} make "
@@ -168,10 +182,54 @@ def _check_las_header(p: Path) -> None:
     if chunk_size > count and chunk_size * record > _LAZ_CHUNK_BUFFER:
         raise FileError(p, f"corrupt LAZ: a chunk size of {chunk_size} points for {count} points (the decoder "
                            f"would allocate {chunk_size * record} bytes)")
+    if layered:
+        _check_laz_layers(p, offset, record, items, chunk_size)
+
+
+#: LASzip item type -> (its size in bytes, or None for the extra bytes; the versions lazrs decodes).
+_LAZ_ITEMS = {0: (None, (1, 2)), 6: (20, (1, 2)), 7: (8, (1, 2)), 8: (6, (1, 2)), 9: (29, (1,)),
+              10: (30, (3, 4)), 11: (6, (3, 4)), 12: (8, (3, 4)), 13: (29, (3, 4)), 14: (None, (3, 4))}
+
+
+def _check_laz_layers(p: Path, offset: int, record: int, items, chunk_size: int) -> None:
+    """Each chunk of a layered (LAS 1.4) LAZ file starts with its first point, its point count and the byte
+    size of every layer; lazrs allocates those sizes as they are. Checked: the count within the chunk size and
+    the layers within the chunk's bytes (from the chunk table)."""
+    import struct
+
+    import lazrs
+
+    layers = sum({10: 9, 11: 1, 12: 2, 13: 1}.get(kind, size) for kind, size, _ in items)
+    with open(p, "rb") as fh:
+        for user, rec, pos, length in _vlr_table(fh):
+            if user == b"laszip encoded" and rec == 22204:
+                fh.seek(pos)
+                vlr_data = fh.read(length)
+        fh.seek(offset)
+        try:
+            table = lazrs.read_chunk_table(fh, lazrs.LazVlr(vlr_data))
+        except BaseException as exc:
+            if not isinstance(exc, Exception) and not _is_panic(exc):
+                raise
+            raise FileError(p, f"corrupt LAZ: unreadable chunk table ({_one_line(exc)})") from exc
+        start = offset + 8
+        head = record + 4 + 4 * layers
+        for i, (points, nbytes) in enumerate(table):     # points: of a variable-size chunk (else chunk_size)
+            fh.seek(start)
+            raw = fh.read(head)
+            if len(raw) < head or nbytes < head:
+                raise FileError(p, f"truncated or corrupt LAZ: chunk {i} at byte {start} is cut short")
+            n = struct.unpack_from("<I", raw, record)[0]
+            sizes = struct.unpack_from(f"<{layers}I", raw, record + 4)
+            if n > (points if chunk_size == 0xFFFFFFFF else chunk_size) or sum(sizes) > nbytes - head:
+                raise FileError(p, f"corrupt LAZ: chunk {i} declares {n} points in layers of {sum(sizes)} bytes, "
+                                   f"the chunk holds {nbytes - head} bytes (chunk size {chunk_size})")
+            start += nbytes
 
 
 def _laszip_vlr(p: Path):
-    """``(chunk size, [item sizes])`` of the ``laszip encoded`` VLR (record 22204), or None where there is none."""
+    """``(compressor, chunk size, [(item type, size, version)])`` of the ``laszip encoded`` VLR (record 22204),
+    or None where there is none."""
     import struct
 
     with open(p, "rb") as fh:
@@ -179,11 +237,12 @@ def _laszip_vlr(p: Path):
             if user == b"laszip encoded" and record == 22204 and length >= 34:
                 fh.seek(pos)
                 raw = fh.read(length)
+                compressor = struct.unpack_from("<H", raw, 0)[0]
                 chunk_size = struct.unpack_from("<I", raw, 12)[0]
                 n = struct.unpack_from("<H", raw, 32)[0]
                 if 34 + 6 * n > len(raw):
                     raise FileError(p, f"corrupt LAZ: the LASzip record declares {n} items in {length} bytes")
-                return chunk_size, [struct.unpack_from("<H", raw, 34 + 6 * i + 2)[0] for i in range(n)]
+                return compressor, chunk_size, [struct.unpack_from("<HHH", raw, 34 + 6 * i) for i in range(n)]
     return None
 
 
