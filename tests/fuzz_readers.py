@@ -6,12 +6,15 @@ numbers in the header changed, lines duplicated; for LAS/LAZ the binary header a
 hostile values; for E57 the XML's numbers changed and the page checksums repaired after every mutation,
 so that libE57Format's parser, not only its checksum test, sees the damage). A reader may return a result
 or raise a :class:`rotorreg.RotorregError`; anything else fails: another exception, a Python warning, an
-input that takes longer than ``_PER_INPUT_SECONDS`` (a hang), and a crash of the process (a signal from
-native code: the reads run in a worker process, restarted after a crash or a hang). Memory is bounded by
-the caller (``tests/test_fuzz.py`` runs this under ``RLIMIT_AS``; the worker inherits the limit).
+input that takes more than ``_PER_INPUT_SECONDS`` of CPU time (a loop) or six times that of wall-clock time
+(a blocking read), a peak memory more than ``_MEMORY_GROWTH_MIB`` above the worker's before the input, and a
+crash of the process (a signal from native code). The reads run in a worker process, restarted after a
+crash or a hang and every ``_WORKER_INPUTS`` inputs. Memory is bounded by the caller too
+(``tests/test_fuzz.py`` runs this under ``RLIMIT_AS``; the worker inherits the limit).
 
-Run by the test suite with a fixed seed and a short budget; for a longer run during development (about
-250 inputs a second on one core; ``--only .e57`` or ``--only .las,.laz`` to fuzz a few formats)::
+Run by the test suite with a fixed seed and a short budget; for a longer run during development (60 to 250
+inputs a second on one core, by format and load; ``--only .e57`` or ``--only .las,.laz`` to fuzz a few
+formats; the failing inputs stay in ``--keep DIR``)::
 
     .venv/bin/python tests/fuzz_readers.py --seconds 600 --seed 7
 """
@@ -35,6 +38,8 @@ from pathlib import Path
 import numpy as np
 
 _PER_INPUT_SECONDS = 10
+#: Seconds a new worker may take to import the readers' libraries (a loaded machine is slow to start one).
+_START_SECONDS = 300
 #: Peak memory reading a single input may add to the worker's resident memory (the seeds are a few KiB to 2 MB; the largest arrays a
 #: reader may make from them are a few MB). A higher peak is a failure: a header that makes a reader allocate
 #: for data the file does not hold.
@@ -307,6 +312,13 @@ def _worker() -> int:
 
     warnings.simplefilter("error")
     out = sys.stdout
+    for name in ("plyfile", "trimesh", "pypcd4", "laspy", "lazrs", "pye57"):    # before the clock runs
+        try:
+            __import__(name)
+        except ImportError:
+            pass
+    out.write("ready\n")
+    out.flush()
     for line in sys.stdin:
         name, path = line.rstrip("\n").split("\t")
         _reset_peak()
@@ -341,6 +353,30 @@ class _Worker:
     def start(self):
         self.proc = subprocess.Popen([sys.executable, __file__, "--worker"], cwd=self.folder, stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
+        ready, _, _ = select.select([self.proc.stdout], [], [], _START_SECONDS)
+        if not ready or self.proc.stdout.readline() != "ready\n":
+            self.stop()
+            raise RuntimeError(f"the fuzz worker did not start within {_START_SECONDS} s")
+
+    def _cpu(self) -> float:
+        """CPU seconds the worker has used (``/proc/PID/stat`` utime + stime)."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return 0.0
+
+    def _wait(self) -> bool:
+        """Wait for an answer: False once the worker has spent ``_PER_INPUT_SECONDS`` of CPU on this input (a
+        loop) or six times that of wall-clock time (a blocking read); CPU time, so a loaded machine is no hang."""
+        t0, c0 = time.monotonic(), self._cpu()
+        while True:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
+            if ready:
+                return True
+            if self._cpu() - c0 > _PER_INPUT_SECONDS or time.monotonic() - t0 > 6 * _PER_INPUT_SECONDS:
+                return False
 
     def read(self, name: str, path: Path) -> tuple:
         """``(True, None)`` when the file was read, ``(False, None)`` when refused with a rotorreg error,
@@ -352,10 +388,9 @@ class _Worker:
             self.proc.stdin.flush()
         except BrokenPipeError:
             return False, self._died()
-        ready, _, _ = select.select([self.proc.stdout], [], [], _PER_INPUT_SECONDS)
-        if not ready:
+        if not self._wait():
             self.stop()
-            return False, f"no answer within {_PER_INPUT_SECONDS} s"
+            return False, f"no answer within {_PER_INPUT_SECONDS} s of CPU time or {6 * _PER_INPUT_SECONDS} s"
         line = self.proc.stdout.readline()
         if not line:
             return False, self._died()
