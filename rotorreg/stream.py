@@ -30,7 +30,8 @@ import numpy as np
 from .errors import DegenerateError, FileError, InputError
 from .estimators import ESTIMATORS
 from .files import check_readable
-from .registration import DEGENERATE_BELOW, _degenerate_reason, _median
+from .kernel import compiled
+from .registration import DEGENERATE_BELOW, _degenerate_reason
 from .transform import Transform, rotation_entries
 
 __all__ = ["AUTO_STREAM_POINTS", "CHUNK", "streamable", "point_count", "open_chunks", "StreamFit", "fit_streamed"]
@@ -76,12 +77,19 @@ class NpyChunks:
             raise FileError(p, "no points: the array has 0 rows, expected at least 1")
 
     def chunks(self, size: int = CHUNK):
+        for rows, _ in self.raw_chunks(size):
+            yield rows.astype(np.float64)
+
+    def raw_chunks(self, size: int = CHUNK):
+        """Yield ``(rows, None)``: ``(k, 3)`` rows as stored where float32/float64 in native order, else float64."""
         self._fh.seek(self._start)
+        native = self.dtype.isnative and self.dtype.kind == "f" and self.dtype.itemsize in (4, 8)
         done = 0
         while done < self.count:
             k = min(size, self.count - done)
             raw = self._fh.read(k * 3 * self.dtype.itemsize)
-            yield np.frombuffer(raw, dtype=self.dtype).reshape(k, 3).astype(np.float64)
+            rows = np.frombuffer(raw, dtype=self.dtype).reshape(k, 3)
+            yield (rows if native else rows.astype(np.float64)), None
             done += k
 
     def close(self):
@@ -132,6 +140,28 @@ def point_count(path) -> int | None:
 # the passes
 
 
+class _CompiledMoments:
+    """:class:`_Moments` computed by the compiled kernel (``stream_moments`` of ``rotorreg/_kernel/stream.c``),
+    straight from the stored rows: integers scaled in its loop, blocks of 256 centred at the running mean."""
+
+    def __init__(self, ck):
+        self._ck = ck
+        self._state = np.zeros(47)
+
+    @property
+    def total(self):
+        return float(self._state[0])
+
+    def add(self, P, ps, Q, qs, w):
+        self._ck.stream_moments(self._state, P, ps, Q, qs, w)
+
+    def result(self):
+        st = self._state
+        M = (st[13:24] + st[24:35]) + st[35:46]
+        b = tuple(M[:9].tolist())
+        return b, float(M[9]), float(M[10]), st[1:4] + st[7:10], st[4:7] + st[10:13]
+
+
 class _Moments:
     """Running weighted moments of paired chunks: each chunk is shifted by its own provisional centre
     (the mean of a strided sample of it; the subtraction is exact for coordinates far from zero),
@@ -146,7 +176,8 @@ class _Moments:
         self.total = 0.0
         self._buf = None
 
-    def add(self, P, Q, w):
+    def add(self, P, ps, Q, qs, w):
+        P, Q = _float(P, ps), _float(Q, qs)
         for s in range(0, len(P), _BLOCK):      # short BLAS sums: rounding grows with the length summed
             self._add(P[s:s + _BLOCK], Q[s:s + _BLOCK], None if w is None else w[s:s + _BLOCK])
 
@@ -210,19 +241,21 @@ class _Replay:
         self._passes = 0
 
     def chunks(self, size):
+        """Yield ``(rows, scale_offset)`` chunks (:func:`_float` turns one into float64 coordinates)."""
         r = self.reader
         first = self._passes == 0
         self._passes += 1
         if not getattr(r, "compressed", False) or not hasattr(r, "integers"):
-            yield from r.chunks(size)
+            yield from r.raw_chunks(size)
             return
+        so = r.scale_offset
         if first:
             import tempfile
 
             self._spill = tempfile.TemporaryFile(prefix="rotorreg-stream-")
             for ints in r.integers(size):
                 self._spill.write(memoryview(np.ascontiguousarray(ints)).cast("B"))
-                yield r.scale(ints)
+                yield ints, so
             return
         self._spill.seek(0)
         buf = np.empty((min(size, self.count), 3), dtype=np.int32)
@@ -230,7 +263,7 @@ class _Replay:
         while done < self.count:
             k = min(len(buf), self.count - done)
             self._spill.readinto(memoryview(buf[:k]).cast("B"))
-            yield r.scale(buf[:k])
+            yield buf[:k], so
             done += k
 
     def close(self):
@@ -256,18 +289,19 @@ class _Pairs:
         self._gathered = None
 
     def __iter__(self):
+        """Yield ``(P, p_so, Q, q_so, w, start)``: rows and their scale/offset (:func:`_float`) per file."""
         size, w = self.size, self.weights
         if self.si is None:
             start = 0
-            for P, Q in zip(self.a.chunks(size), self.b.chunks(size)):
-                yield P, Q, None if w is None else w[start:start + len(P)], start
+            for (P, ps), (Q, qs) in zip(self.a.chunks(size), self.b.chunks(size)):
+                yield P, ps, Q, qs, None if w is None else w[start:start + len(P)], start
                 start += len(P)
             return
         if self._gathered is None:
             self._gathered = (_gather(self.a, self.si, size), _gather(self.b, self.ti, size))
         P, Q = self._gathered
         for s in range(0, len(P), size):
-            yield P[s:s + size], Q[s:s + size], None if w is None else w[s:s + size], s
+            yield P[s:s + size], None, Q[s:s + size], None, None if w is None else w[s:s + size], s
 
     def close(self):
         for r in (self.a, self.b):
@@ -281,32 +315,68 @@ def _gather(replay, index, size):
     order = np.argsort(index, kind="stable")
     sorted_index = index[order]
     start = 0
-    for chunk in replay.chunks(size):
+    for chunk, so in replay.chunks(size):
         lo, hi = np.searchsorted(sorted_index, [start, start + len(chunk)])
         sel = order[lo:hi]
-        out[sel] = chunk[index[sel] - start]
+        out[sel] = _float(chunk[index[sel] - start], so)
         start += len(chunk)
+    return out
+
+
+def _float(rows, so):
+    """``(k, 3)`` float64 coordinates of a chunk: stored integers ``X·scale + offset`` (``so``: the scales, then
+    the offsets; as laspy computes them), or float rows as they are."""
+    if so is None:
+        return np.asarray(rows, dtype=np.float64)
+    out = rows.astype(np.float64)
+    out *= so[:3]
+    out += so[3:]
     return out
 
 
 _RBLOCK = 16384     # rows per BLAS product in the residual pass: one (N, 3) @ (3, 3) call is ~80× slower
 
 
-def _squared_residuals(P, Q, A, t):
-    """``|q − (p·A + t)|²`` and ``|q − p|²`` per pair, ``(k,)`` each, in cache-sized blocks."""
+def _squared_residuals(P, Q, A, cp, cq):
+    """``|(q − c_q) − (p − c_p)·A|²`` (the residual of ``q ≈ p·A + t``, ``t = c_q − c_p·A``, centred: no offset of
+    the data rounds the product) and ``|q − p|²`` per pair, ``(k,)`` each, in cache-sized blocks."""
     k = len(P)
     after, before = np.empty(k), np.empty(k)
-    buf = np.empty((min(k, _RBLOCK), 3))
+    buf, u = np.empty((min(k, _RBLOCK), 3)), np.empty((min(k, _RBLOCK), 3))
     for s in range(0, k, _RBLOCK):
         e = min(k, s + _RBLOCK)
-        d = buf[:e - s]
-        np.matmul(P[s:e], A, out=d)
-        d += t
-        np.subtract(Q[s:e], d, out=d)
+        d, x = buf[:e - s], u[:e - s]
+        np.subtract(P[s:e], cp, out=x)
+        np.matmul(x, A, out=d)
+        np.subtract(Q[s:e], cq, out=x)
+        np.subtract(x, d, out=d)
         np.einsum("ij,ij->i", d, d, out=after[s:e])
         np.subtract(Q[s:e], P[s:e], out=d)
         np.einsum("ij,ij->i", d, d, out=before[s:e])
     return after, before
+
+
+def _median_of_squares(r2, hist=None) -> float:
+    """The median of ``sqrt(r2)`` (``r2`` ≥ 0): the middle squared value(s) selected, then their roots. With
+    ``hist`` (counts of the top 16 bits of ``r2``'s values, which order non-negative floats) only the values
+    in the bin of each middle rank are partitioned."""
+    n = r2.size
+    ranks = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+    if hist is None:
+        part = np.partition(r2, ranks)
+        mid = [float(part[j]) for j in ranks]
+    else:
+        bits = r2.view(np.uint32 if r2.dtype == np.float32 else np.uint64)
+        shift = 8 * r2.dtype.itemsize - 16
+        cum = np.cumsum(hist)
+        mid, held = [], {}
+        for j in ranks:
+            b = int(np.searchsorted(cum, j, side="right"))
+            if b not in held:
+                held[b] = np.sort(r2[(bits >> shift) == b])
+            mid.append(float(held[b][j - (int(cum[b - 1]) if b else 0)]))
+    roots = [math.sqrt(v) for v in mid]
+    return roots[0] if n % 2 else 0.5 * (roots[0] + roots[1])
 
 
 class StreamFit:
@@ -317,6 +387,20 @@ class StreamFit:
     def __init__(self, transform, data, sample, dropped, degeneracy):
         self.transform, self.data, self.sample, self.dropped, self.degeneracy = (
             transform, data, sample, dropped, degeneracy)
+
+
+def _prepare(ck, P, ps, Q, qs, w, start, source, target, drop_invalid):
+    """A chunk pair as the moments and residuals take it: ``(P, p_so, Q, q_so, w, dropped)``. Stored integers
+    stay integers for the compiled kernel (scaled in its loop) and are scaled here for the numpy one; float rows
+    are checked for NaN/Inf (:func:`_clean`)."""
+    if ps is not None and qs is not None and ck is not None:
+        return P, ps, Q, qs, w, 0                       # integers are finite
+    if ps is not None or ck is None:
+        P = _float(P, ps)
+    if qs is not None or ck is None:
+        Q = _float(Q, qs)
+    P, Q, w, d = _clean(P, Q, w, start, source, target, drop_invalid)
+    return P, None, Q, None, w, d
 
 
 def _clean(P, Q, w, start, source, target, drop_invalid):
@@ -388,18 +472,19 @@ def _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_deg
     pairs.weights = w
 
     # pass 1: the moments
-    m = _Moments()
+    ck = compiled()
+    m = _Moments() if ck is None else _CompiledMoments(ck)
     dropped = 0
     step = max(1, math.ceil(npairs / sample_points)) if sample_points else npairs + 1
     sample_p, sample_q = [], []
-    for P, Q, wc, start in pairs:
-        P, Q, wc, d = _clean(P, Q, wc, start, source, target, drop_invalid)
+    for P, ps, Q, qs, wc, start in pairs:
+        P, ps, Q, qs, wc, d = _prepare(ck, P, ps, Q, qs, wc, start, source, target, drop_invalid)
         dropped += d
         if len(P):
-            m.add(P, Q, wc)
+            m.add(P, ps, Q, qs, wc)
             first = (-(start - dropped + d)) % step
-            sample_p.append(P[first::step].copy())
-            sample_q.append(Q[first::step].copy())
+            sample_p.append(np.array(_float(P[first::step], ps), dtype=np.float64))
+            sample_q.append(np.array(_float(Q[first::step], qs), dtype=np.float64))
     if not m.total > 0:
         raise InputError("every pair has NaN or Inf coordinates or zero weight, nothing left to align")
     b, spp, sqq, cp, cq = m.result()
@@ -421,32 +506,35 @@ def _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_deg
 
     # pass 2: residuals before and after
     n = npairs - dropped
-    r32 = np.empty(n, dtype=np.float64 if n <= EXACT_MEDIAN_PAIRS else np.float32)
+    r2 = np.empty(n, dtype=np.float64 if n <= EXACT_MEDIAN_PAIRS else np.float32)
+    hist = np.zeros(1 << 16, dtype=np.uint64) if ck is not None else None
     ss_before = ss_after = 0.0
     top = 0.0
     k = 0
     A = s * R.T
-    for P, Q, wc, start in pairs:
-        P, Q, wc, _ = _clean(P, Q, wc, start, source, target, True)
+    At = np.ascontiguousarray(A, dtype=np.float64).ravel()
+    for P, ps, Q, qs, wc, start in pairs:
+        P, ps, Q, qs, wc, _ = _prepare(ck, P, ps, Q, qs, wc, start, source, target, True)
         if not len(P):
             continue
-        ra, rb = _squared_residuals(P, Q, A, t)
-        if wc is None:
-            ss_before += float(rb.sum())
-            ss_after += float(ra.sum())
+        out = r2[k:k + len(P)]
+        if ck is not None:
+            sa, sb, mx = ck.stream_residuals(P, ps, Q, qs, wc, At, cp, cq, out, hist)
         else:
-            ss_before += float(wc @ rb)
-            ss_after += float(wc @ ra)
-        np.sqrt(ra, out=ra)
-        top = max(top, float(ra.max()))
-        r32[k:k + len(ra)] = ra
-        k += len(ra)
+            ra, rb = _squared_residuals(P, Q, A, cp, cq)
+            sa, sb = (float(ra.sum()), float(rb.sum())) if wc is None else (float(wc @ ra), float(wc @ rb))
+            mx = float(ra.max())
+            out[:] = ra
+        ss_after += sa
+        ss_before += sb
+        top = max(top, mx)
+        k += len(P)
     total = m.total
     data = T.to_dict()
     data["centroid_source"] = cp.tolist()
     data["centroid_target"] = cq.tolist()
     data["metrics"] = {"n": int(n), "rmse_before": math.sqrt(ss_before / total), "rmse": math.sqrt(ss_after / total),
-                       "max": top, "median": _median(r32)}
+                       "max": math.sqrt(top), "median": _median_of_squares(r2, hist)}
     from .registration import ILL_CONDITIONED_BELOW
 
     data["diagnostics"] = {"degeneracy": float(est.gap), "well_determined": bool(est.gap >= ILL_CONDITIONED_BELOW),

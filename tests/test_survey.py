@@ -342,7 +342,15 @@ def test_streamed_with_correspondences_weights_and_small_chunks(tmp_path):
     ref = register(P[pairs[:, 0]], Q[pairs[:, 1]], w)
     assert np.abs(fit.transform.matrix - ref.matrix).max() < 1e-9
     assert fit.data["metrics"]["rmse"] == pytest.approx(ref.rmse, rel=1e-9)
-    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)), rel=1e-12)
+    # the streamed residuals are centred, so they are not rounded at the data's offset (~4e6 here, ulp 9e-10)
+    # as the in-memory ones are: against those to the coordinates' rounding, against an exact oracle tightly
+    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)), rel=1e-7)
+    T = fit.transform
+    Pl, Ql = (np.asarray(X, dtype=np.longdouble) for X in (P[pairs[:, 0]], Q[pairs[:, 1]]))
+    cp, cq = np.array(fit.data["centroid_source"]), np.array(fit.data["centroid_target"])
+    exact = np.sqrt((((Ql - cq) - (Pl - cp) @ (T.scale * T.rotation.T)) ** 2).sum(axis=1))
+    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(exact)), rel=1e-12)
+    assert fit.data["metrics"]["max"] == pytest.approx(float(exact.max()), rel=1e-12)
 
 
 def test_streamed_nan_rows_are_an_error_or_dropped(tmp_path):

@@ -769,6 +769,9 @@ static PyObject *py_use_moments(PyObject *self, PyObject *args)
     return NULL;
 }
 
+PyObject *py_stream_moments(PyObject *self, PyObject *args);   /* stream.c */
+PyObject *py_stream_residuals(PyObject *self, PyObject *args);
+
 static PyMethodDef methods[] = {
     {"use_moments", py_use_moments, METH_VARARGS,
      "use_moments('baseline' | 'best'): the moments loop built for the baseline, or the best the processor runs "
@@ -776,6 +779,11 @@ static PyMethodDef methods[] = {
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},
+    {"stream_moments", py_stream_moments, METH_VARARGS,
+     "stream_moments(state, P, p_scale_offset, Q, q_scale_offset, w): add a chunk pair to streamed moments (stream.c)"},
+    {"stream_residuals", py_stream_residuals, METH_VARARGS,
+     "stream_residuals(P, p_so, Q, q_so, w, A, cp, cq, out2, hist) -> (sum w|(q-cq)-(p-cp)A|^2, sum w|q-p|^2, "
+     "max |(q-cq)-(p-cp)A|^2) (stream.c)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -213,6 +213,18 @@ class LasChunks:
                 done += k
                 yield self._xyz_view(buf[:k])
 
+    @property
+    def scale_offset(self) -> np.ndarray:
+        """``(6,)`` float64: the header's scales, then its offsets."""
+        h = self.header
+        return np.concatenate([np.asarray(h.scales, np.float64), np.asarray(h.offsets, np.float64)])
+
+    def raw_chunks(self, size: int = CHUNK_POINTS):
+        """Yield ``(ints, scale_offset)``: the stored ``X, Y, Z`` (:meth:`integers`) and :attr:`scale_offset`."""
+        so = self.scale_offset
+        for ints in self.integers(size):
+            yield ints, so
+
     def chunks(self, size: int = CHUNK_POINTS):
         """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
         for ints in self.integers(size):
