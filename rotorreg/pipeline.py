@@ -384,9 +384,10 @@ def use_stream(source, target, stream: bool | None, robust) -> bool:
     if robust is not None:
         raise UsageError("--stream cannot be combined with --robust: reweighting needs every pair in memory")
     for opt, path in (("SOURCE", source), ("TARGET", target)):
-        if not streaming.streamable(path):
-            raise UsageError(f"--stream: {opt} {path} cannot be read in chunks; streamable formats: "
-                             ".las .laz .npy")
+        why = streaming.why_not_streamable(path)
+        if why is not None:
+            raise UsageError(f"--stream: {opt} {path} {why}" if why.startswith("cannot") else
+                             f"--stream: {opt} {path}: {why} (streamable formats: {streaming.STREAMABLE})")
     return True
 
 

@@ -75,6 +75,10 @@ class NpyChunks:
         if self.count == 0:
             self._fh.close()
             raise FileError(p, "no points: the array has 0 rows, expected at least 1")
+        if size > self.count * 3 * dtype.itemsize:
+            self._fh.close()
+            raise FileError(p, f"trailing bytes after the array: its header declares {shape} {dtype}, the file holds "
+                               f"{size - self.count * 3 * dtype.itemsize} bytes more")
 
     def chunks(self, size: int = CHUNK):
         for rows, _ in self.raw_chunks(size):
@@ -103,16 +107,30 @@ class NpyChunks:
 
 
 def _readers():
-    from .io import las
+    from .io import las, ply
 
-    table = dict(las.CHUNKED)
+    table = {**las.CHUNKED, **ply.CHUNKED}
     table[".npy"] = NpyChunks
     return table
 
 
+#: What ``--stream`` reads, for messages.
+STREAMABLE = ".las .laz .npy .ply (binary)"
+
+
+def why_not_streamable(path) -> str | None:
+    """Why :func:`open_chunks` cannot read ``path`` (by its suffix, and for a format that streams only in some
+    of its forms, PLY: binary, by its header), or ``None`` when it can."""
+    reader = _readers().get(Path(os.fspath(path)).suffix.lower())
+    if reader is None:
+        return f"cannot be read in chunks; streamable formats: {STREAMABLE}"
+    check = getattr(reader, "why_not", None)
+    return None if check is None else check(path)
+
+
 def streamable(path) -> bool:
-    """True when :func:`open_chunks` can read ``path`` (by its suffix)."""
-    return Path(os.fspath(path)).suffix.lower() in _readers()
+    """True when :func:`open_chunks` can read ``path`` (:func:`why_not_streamable`)."""
+    return why_not_streamable(path) is None
 
 
 def open_chunks(path):
@@ -356,6 +374,9 @@ def _squared_residuals(P, Q, A, cp, cq):
     return after, before
 
 
+_MEDIAN_BLOCK = 1 << 20
+
+
 def _median_of_squares(r2, hist=None) -> float:
     """The median of ``sqrt(r2)`` (``r2`` ≥ 0): the middle squared value(s) selected, then their roots. With
     ``hist`` (counts of the top 16 bits of ``r2``'s values, which order non-negative floats) only the values
@@ -372,8 +393,9 @@ def _median_of_squares(r2, hist=None) -> float:
         mid, held = [], {}
         for j in ranks:
             b = int(np.searchsorted(cum, j, side="right"))
-            if b not in held:
-                held[b] = np.sort(r2[(bits >> shift) == b])
+            if b not in held:          # the values in bin b, gathered block by block (no (n,) temporaries)
+                held[b] = np.sort(np.concatenate([r2[s:s + _MEDIAN_BLOCK][(bits[s:s + _MEDIAN_BLOCK] >> shift) == b]
+                                                  for s in range(0, n, _MEDIAN_BLOCK)]))
             mid.append(float(held[b][j - (int(cum[b - 1]) if b else 0)]))
     roots = [math.sqrt(v) for v in mid]
     return roots[0] if n % 2 else 0.5 * (roots[0] + roots[1])

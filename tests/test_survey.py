@@ -370,9 +370,9 @@ def test_stream_refuses_what_it_cannot_do(tmp_path):
     s, t_path, *_ = _pair(tmp_path, n=300, compress=False)
     r = run("align", "--stream", "--robust", "huber", s, t_path, ok=False)
     assert r.returncode == 2 and "--robust" in r.stderr
-    rio.save(tmp_path / "a.ply", las_xyz(laspy.read(str(s))))
-    r = run("align", "--stream", tmp_path / "a.ply", t_path, ok=False)
-    assert r.returncode == 2 and "a.ply" in r.stderr
+    rio.save(tmp_path / "a.obj", las_xyz(laspy.read(str(s))))
+    r = run("align", "--stream", tmp_path / "a.obj", t_path, ok=False)
+    assert r.returncode == 2 and "a.obj" in r.stderr
 
 
 _LIMITED = """

@@ -242,6 +242,117 @@ def _read_ascii_body(p: Path, body: int) -> str:
     return _read_bytes(p)[body:].decode("ascii", errors="replace")
 
 
+# --- reading in chunks (streamed alignment) --------------------------------------------------------
+
+
+class PlyChunks:
+    """The vertices of a binary PLY read in chunks of records (``rotorreg.stream``), without plyfile.
+
+    Streamable: a binary PLY (either byte order) whose vertex element has no list property and is preceded
+    only by elements of fixed-size records. The file must hold at least the declared vertex records
+    (what follows them, faces say, is not read).
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        why = self._layout()
+        if why:
+            raise FileError(self.path, why)
+        self._check()
+
+    @classmethod
+    def why_not(cls, path) -> str | None:
+        """Why ``path`` is a PLY that cannot be streamed (ASCII, lists in or before the vertices), or ``None``
+        (also for a file that cannot be opened or is corrupt: reading it says why)."""
+        reader = cls.__new__(cls)
+        reader.path = Path(path)
+        try:
+            return reader._layout()
+        except (OSError, FileError):
+            return None
+
+    def _layout(self) -> str | None:
+        """Parse the header: ``None`` when the layout can be streamed, else why not; FileError when corrupt."""
+        p = self.path
+        with open(p, "rb") as fh:
+            head = fh.read(1 << 16)
+        if not head.startswith(b"ply") or head[3:4] not in (b"\n", b"\r"):
+            raise FileError(p, f"not a PLY file: expected the magic line 'ply', found {_preview(head[:8])}")
+        header = _ply_header(head)
+        if header is None:
+            raise FileError(p, "bad PLY header: no end_header in its first 64 KiB")
+        fmt, elements, body = header
+        if fmt not in ("binary_little_endian", "binary_big_endian"):
+            return f"is {fmt} PLY: only binary PLY can be read in chunks"
+        order = ">" if fmt == "binary_big_endian" else "<"
+        offset = body
+        for name, count, props in elements:
+            if any(prop[1] for prop in props):
+                if name == "vertex":
+                    return "PLY vertex element has list properties: cannot read it in chunks"
+                return f"PLY element '{name}' before the vertices has list properties: cannot read it in chunks"
+            dtype = np.dtype([(prop[0], order + prop[2]) for prop in props])
+            if name == "vertex":
+                break
+            offset += count * dtype.itemsize
+        else:
+            raise FileError(p, "PLY header declares no 'vertex' element")
+        self.count, self.dtype, self._offset = int(count), dtype, offset
+        return None
+
+    def _check(self) -> None:
+        p, d, count = self.path, self.dtype, self.count
+        missing = [c for c in "xyz" if c not in (d.names or ())]
+        if missing:
+            raise FileError(p, f"PLY vertex element has no {'/'.join(missing)} field; found: {', '.join(d.names)}")
+        if count <= 0:
+            raise FileError(p, "no points: the PLY vertex element has 0 rows, expected at least 1")
+        size = p.stat().st_size
+        if size < self._offset + count * d.itemsize:
+            raise FileError(p, f"truncated PLY: the header declares {count} vertex records of {d.itemsize} bytes at "
+                               f"byte {self._offset}, the file holds {max(size - self._offset, 0) // d.itemsize}")
+
+    def raw_chunks(self, size: int = 1 << 18):
+        """Yield ``((k, 3) rows, None)``: a view of x, y, z in the records where they are adjacent fields of one
+        native float type, else a float64 copy."""
+        d = self.dtype
+        f = [d.fields[c] for c in "xyz"]
+        t = f[0][0]
+        adjacent = (all(x[0] == t for x in f) and t.isnative and t.kind == "f"
+                    and f[1][1] == f[0][1] + t.itemsize and f[2][1] == f[0][1] + 2 * t.itemsize)
+        buf = np.empty(min(size, self.count), dtype=d)
+        raw = buf.view(np.uint8)
+        with open(self.path, "rb") as fh:
+            fh.seek(self._offset)
+            done = 0
+            while done < self.count:
+                k = min(len(buf), self.count - done)
+                got = fh.readinto(raw[:k * d.itemsize])
+                if got != k * d.itemsize:
+                    raise FileError(self.path, f"truncated PLY: the data ends after {done + got // d.itemsize} "
+                                               f"of {self.count} vertex records")
+                rec = buf[:k]
+                if adjacent:
+                    rows = raw[:k * d.itemsize].reshape(k, d.itemsize)[:, f[0][1]:f[0][1] + 3 * t.itemsize].view(t)
+                else:
+                    rows = np.stack([rec[c].astype(np.float64) for c in "xyz"], axis=1)
+                done += k
+                yield rows, None
+
+    def chunks(self, size: int = 1 << 18):
+        for rows, _ in self.raw_chunks(size):
+            yield rows.astype(np.float64)
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 # --- writing the source moved ---------------------------------------------------------------------
 
 _TYPE_NAMES = {"f4": "float", "f8": "double"}
@@ -346,3 +457,5 @@ def _save_ply(tmp: Path, points, faces, binary):
 LOADERS = {".ply": _load_ply}
 SAVERS = {".ply": _save_ply}
 MOVERS = {"ply": _move_ply}
+#: Suffix → a chunked reader (``rotorreg.stream``).
+CHUNKED = {".ply": PlyChunks}
