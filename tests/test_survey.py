@@ -559,3 +559,28 @@ def test_points_to_e57_keep_nan_points(tmp_path):
     rio.save(tmp_path / "p.e57", P)
     back = rio.load(tmp_path / "p.e57").points
     assert np.isnan(back[7]).all() and np.array_equal(np.delete(back, 7, 0), np.delete(P, 7, 0))
+
+
+def test_uncompressed_las_is_read_without_laspy_as_laspy_reads_it(tmp_path):
+    """LasRecords (the streamed path's reader of uncompressed LAS, no laspy import) gives laspy's coordinates,
+    count and CRS on every real sample, and refuses the bad files LasChunks refuses."""
+    import glob
+
+    files = sorted(glob.glob(str(REAL / "laspy" / "*.las")))
+    assert files
+    for f in files:
+        a, b = rlas.LasChunks(Path(f)), rlas.LasRecords(Path(f))
+        assert a.count == b.count
+        assert np.array_equal(np.concatenate(list(a.chunks(1000))), np.concatenate(list(b.chunks(333))))
+        assert rlas.crs_info(a.header) == rlas.read_crs(Path(f)), f
+    for name in _bad_files(tmp_path):
+        if name.endswith(".las"):
+            with pytest.raises(FileError):
+                rlas.LasRecords(tmp_path / name)
+            with pytest.raises(FileError):
+                rlas.LasChunks(tmp_path / name)
+    code = ("import sys, rotorreg.stream as s; from rotorreg import io; io.read_crs(sys.argv[1]); "
+            "s.fit_streamed(sys.argv[1], sys.argv[1]); print('laspy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "ok.las")], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"

@@ -31,7 +31,7 @@ from ..errors import FileError
 from ..files import one_line as _one_line
 from ._common import _require
 
-__all__ = ["LasChunks", "load_las", "save_las", "write_moved", "crs_info", "LOADERS", "SAVERS", "CHUNKED"]
+__all__ = ["LasChunks", "LasRecords", "load_las", "save_las", "write_moved", "crs_info", "LOADERS", "SAVERS", "CHUNKED"]
 
 #: Points per chunk when streaming (about 30–60 MB of records and coordinates).
 CHUNK_POINTS = 1 << 20
@@ -241,6 +241,165 @@ class LasChunks:
 
     def __exit__(self, *exc):
         self.close()
+
+
+#: Bytes of each point format's record before extra bytes (LAS 1.4 R15, table of point data record formats).
+_RECORD_SIZES = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
+
+
+class LasRecords:
+    """An uncompressed LAS file's point records read in chunks straight from its bytes, without laspy (which
+    takes about 0.3 s to import): the public header parsed here, checked as :class:`LasChunks` checks it (point
+    format, record length, a point count that disagrees with the file's size, VLRs that run into the points).
+    Used where only the coordinates are needed (the streamed alignment); a LAZ file goes to :class:`LasChunks`.
+
+    Attributes
+    ----------
+    count : int
+    scale_offset : (6,) float64
+        The header's scales, then its offsets.
+    compressed : bool
+        Always False.
+    """
+
+    compressed = False
+
+    def __init__(self, path):
+        import struct
+
+        self.path = p = Path(os.fspath(path))
+        with open(p, "rb") as fh:
+            head = fh.read(375)
+            if len(head) < 227 or head[:4] != b"LASF":
+                raise FileError(p, f"not a LAS file: expected the signature 'LASF' and a header of at least 227 "
+                                   f"bytes, found {head[:4]!r} and {len(head)} bytes")
+            major, minor = head[24], head[25]
+            if major != 1 or minor > 4:
+                raise FileError(p, f"unsupported LAS version {major}.{minor}, expected 1.0 to 1.4")
+            header_size, offset, nvlr, fmt, length, legacy = struct.unpack_from("<HIIBHI", head, 94)
+            if fmt & 0xC0:
+                raise FileError(p, "is compressed (LAZ): read it with LasChunks")
+            if fmt not in _RECORD_SIZES:
+                raise FileError(p, f"unknown point format {fmt} (LAS defines 0 to 10)")
+            if length < _RECORD_SIZES[fmt]:
+                raise FileError(p, f"point format {fmt} records need at least {_RECORD_SIZES[fmt]} bytes, the "
+                                   f"header declares {length}")
+            if header_size < 227 or offset < header_size:
+                raise FileError(p, f"corrupt LAS header: header size {header_size}, point data at byte {offset}")
+            count, evlr_start, nevlr = legacy, 0, 0
+            if minor >= 4 and len(head) >= 375:
+                evlr_start, nevlr, count64 = struct.unpack_from("<QIQ", head, 235)
+                count = count64 or legacy
+            self.scale_offset = np.array(struct.unpack_from("<6d", head, 131), dtype=np.float64)
+            _vlr_table(fh, p)
+        self.count, self.record_size, self._offset = int(count), int(length), int(offset)
+        self._evlrs = (int(evlr_start), int(nevlr))
+        if self.count == 0:
+            raise FileError(p, "no points: the header declares 0 point records, expected at least 1")
+        end = int(evlr_start) if nevlr else p.stat().st_size
+        room = end - self._offset
+        if room < self.count * length:
+            raise FileError(p, f"truncated: the header declares {self.count} point records of {length} bytes, "
+                               f"the file holds {max(room, 0) // length}")
+        if room - self.count * length >= length:
+            raise FileError(p, f"the header declares {self.count} point records but the file holds "
+                               f"{room // length} (point count disagrees with the header)")
+
+    def integers(self, size: int = CHUNK_POINTS):
+        """Yield the stored ``X, Y, Z`` as ``(k, 3)`` int32 views (valid until the next) of records read into a
+        reused buffer, in file order."""
+        length = self.record_size
+        buf = np.empty(min(size, self.count) * length, dtype=np.uint8)
+        with open(self.path, "rb") as fh:
+            fh.seek(self._offset)
+            done = 0
+            while done < self.count:
+                k = min(len(buf) // length, self.count - done)
+                got = fh.readinto(memoryview(buf)[:k * length])
+                if got != k * length:
+                    raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
+                                               f"the data ends after {done + got // length}")
+                done += k
+                yield buf[:k * length].reshape(k, length)[:, :12].view("<i4")
+
+    def raw_chunks(self, size: int = CHUNK_POINTS):
+        so = self.scale_offset
+        for ints in self.integers(size):
+            yield ints, so
+
+    def chunks(self, size: int = CHUNK_POINTS):
+        for ints in self.integers(size):
+            out = ints.astype(np.float64)
+            out *= self.scale_offset[:3]
+            out += self.scale_offset[3:]
+            yield out
+
+    def crs(self) -> dict | None:
+        """:func:`crs_info` of the file, from the bytes of its VLRs and EVLRs."""
+        import struct
+
+        records = []
+        with open(self.path, "rb") as fh:
+            for user, record, pos, length in _vlr_table(fh):
+                if user == b"LASF_Projection":
+                    fh.seek(pos)
+                    records.append((record, fh.read(length)))
+            start, n = self._evlrs
+            pos = start
+            for _ in range(n):
+                fh.seek(pos)
+                head = fh.read(60)
+                if len(head) < 60:
+                    break
+                user, (record, length) = head[2:18].split(b"\0")[0], struct.unpack_from("<HQ", head, 18)
+                if user == b"LASF_Projection":
+                    records.append((record, fh.read(length)))
+                pos += 60 + length
+        return _crs_from_records(_parsed_projection(records))
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _parsed_projection(records) -> list:
+    """``[(kind, value)]`` of raw ``LASF_Projection`` records ``(record id, bytes)``, parsed as laspy parses them
+    (a record laspy cannot parse is skipped, as laspy keeps it unparsed)."""
+    import struct
+
+    out = []
+    for record, data in records:
+        try:
+            if record == 2112:
+                out.append(("wkt", data.decode("utf-8").rstrip("\0")))
+            elif record == 34735:
+                if len(data) < 8:
+                    continue
+                k = (len(data) - 8) // 8
+                out.append(("geokeys", [struct.unpack_from("<4H", data, 8 + 8 * i) for i in range(k)]))
+            elif record == 34736:
+                if len(data) % 8:
+                    continue
+                out.append(("doubles", list(struct.unpack(f"<{len(data) // 8}d", data))))
+            elif record == 34737:
+                out.append(("ascii", [t.decode("ascii") for t in data.split(b"\0")]))
+        except (UnicodeDecodeError, struct.error):
+            continue
+    return out
+
+
+def _las_reader(path):
+    """:class:`LasRecords` for an uncompressed LAS file (no laspy), else :class:`LasChunks`."""
+    with open(os.fspath(path), "rb") as fh:
+        head = fh.read(105)
+    if len(head) == 105 and head[:4] == b"LASF" and not head[104] & 0xC0:
+        return LasRecords(path)
+    return LasChunks(path)
 
 
 def load_las(p: Path):
@@ -538,20 +697,36 @@ def crs_info(header) -> dict | None:
         count, value], ...], "ascii", "doubles"}`` when the file has GeoTIFF keys. The WKT's values
         win over the GeoTIFF keys' where both are present (as laspy's ``parse_crs`` prefers it).
     """
-    records = list(header.vlrs) + list(header.evlrs or [])
+    parsed = []
+    for v in list(header.vlrs) + list(header.evlrs or []):
+        kind = type(v).__name__
+        if kind == "WktCoordinateSystemVlr":
+            parsed.append(("wkt", v.string))
+        elif kind == "GeoKeyDirectoryVlr":
+            parsed.append(("geokeys", [(int(k.id), int(k.tiff_tag_location), int(k.count), int(k.value_offset))
+                                       for k in v.geo_keys]))
+        elif kind == "GeoAsciiParamsVlr":
+            parsed.append(("ascii", list(v.strings)))
+        elif kind == "GeoDoubleParamsVlr":
+            parsed.append(("doubles", [float(d.value) for d in v.doubles]))
+    return _crs_from_records(parsed)
+
+
+def _crs_from_records(parsed) -> dict | None:
+    """:func:`crs_info` of ``[(kind, value)]`` records: ``("wkt", str)``, ``("geokeys", [(id, location, count,
+    value)])``, ``("ascii", [str])``, ``("doubles", [float])``, in file order."""
     wkt = keys = None
     ascii, doubles = "", []
-    for v in records:
-        kind = type(v).__name__
-        if kind == "WktCoordinateSystemVlr" and wkt is None and v.string.strip():
-            wkt = v.string.strip()
-        elif kind == "GeoKeyDirectoryVlr" and keys is None:
-            entries = [(int(k.id), int(k.tiff_tag_location), int(k.count), int(k.value_offset)) for k in v.geo_keys]
+    for kind, v in parsed:
+        if kind == "wkt" and wkt is None and v.strip():
+            wkt = v.strip()
+        elif kind == "geokeys" and keys is None:
+            entries = list(v)
             keys = {e[0]: (e[1], e[3]) for e in entries}
-        elif kind == "GeoAsciiParamsVlr":
-            ascii = "\0".join(v.strings)
-        elif kind == "GeoDoubleParamsVlr":
-            doubles = [float(d.value) for d in v.doubles]
+        elif kind == "ascii":
+            ascii = "\0".join(v)
+        elif kind == "doubles":
+            doubles = list(v)
     if wkt is None and keys is None:
         return None
     info = {"epsg": None, "name": None, "units": None, "wkt": wkt,
@@ -580,12 +755,12 @@ def crs_info(header) -> dict | None:
 
 
 def read_crs(p: Path, **_) -> dict | None:
-    """:func:`crs_info` of a LAS/LAZ file (reads its header and VLRs only)."""
-    with LasChunks(p) as src:
-        return crs_info(src.header)
+    """:func:`crs_info` of a LAS/LAZ file (reads its header and VLRs only; an uncompressed file without laspy)."""
+    with _las_reader(p) as src:
+        return src.crs() if isinstance(src, LasRecords) else crs_info(src.header)
 
 
 LOADERS = {".las": load_las, ".laz": load_las}
 SAVERS = {".las": save_las, ".laz": save_las}
 #: Suffix → a chunked reader (an object with ``count``, ``chunks(size)`` and ``close()``).
-CHUNKED = {".las": LasChunks, ".laz": LasChunks}
+CHUNKED = {".las": _las_reader, ".laz": _las_reader}
