@@ -283,7 +283,8 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         return _align_streamed(source, target, output=output, matrix_out=matrix_out, aligned=aligned, rerun=rerun,
                                correspondences=correspondences, weights=weights, scale=scale, method=method,
                                invert=invert, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
-                               rerun_up=rerun_up, rerun_max_points=rerun_max_points, ignore_crs=ignore_crs)
+                               rerun_up=rerun_up, rerun_max_points=rerun_max_points, ignore_crs=ignore_crs,
+                               scans=scans, e57_frame=e57_frame)
     src = io.load(source, format, scan=scans[0], e57_frame=e57_frame)
     tgt = io.load(target, format, scan=scans[1], e57_frame=e57_frame)
     crs = (io.read_crs(src), io.read_crs(tgt))
@@ -408,31 +409,36 @@ class _FileRef:
     @property
     def points(self):
         if self._points is None:
-            self._points = io.load(self.path).points
+            sel = self.selection or {}
+            self._points = (io.load(self.path, scan=sel.get("scan"), e57_frame=sel.get("frame", "world")).points
+                            if sel else io.load(self.path).points)
         return self._points
 
 
 def _align_streamed(source, target, *, output, matrix_out, aligned, rerun, correspondences, weights, scale,
                     method, invert, drop_invalid, allow_degenerate, rerun_up, rerun_max_points,
-                    ignore_crs) -> AlignReport:
+                    ignore_crs, scans=(None, None), e57_frame="world") -> AlignReport:
     """:func:`align_files` in passes over chunks (:func:`rotorreg.stream.fit_streamed`)."""
     from .recording import DEFAULT_MAX_POINTS
-    from .stream import fit_streamed, point_count
+    from .stream import fit_streamed
 
     src, tgt = _FileRef(source), _FileRef(target)
+    for ref, scan in ((src, scans[0]), (tgt, scans[1])):
+        if ref.format == "e57":
+            ref.selection = {"scan": scan, "frame": e57_frame}
     crs = (io.read_crs(src), io.read_crs(tgt))
     warnings = check_crs(str(source), crs[0], str(target), crs[1], ignore=ignore_crs)
     try:
         fit = fit_streamed(source, target, correspondences=correspondences, weights=weights, scale=scale,
                            method=method, drop_invalid=drop_invalid, allow_degenerate=allow_degenerate,
-                           sample_points=(rerun_max_points or DEFAULT_MAX_POINTS) if rerun is not None else 10_000)
+                           sample_points=(rerun_max_points or DEFAULT_MAX_POINTS) if rerun is not None else 10_000,
+                           selections=(src.selection, tgt.selection))
     except DegenerateError as exc:
         raise _degenerate(source, target, exc) from exc
     warnings += _fit_warnings(fit.dropped, fit.degeneracy)
     T = fit.transform.inverse() if invert else fit.transform
-    counts = {key: point_count(path) for key, path in (("source", source), ("target", target))}
-    data = _report_data(fit.data, T, invert, fit.dropped, (source, src.format, counts["source"]),
-                        (target, tgt.format, counts["target"]), crs, correspondences, weights)
+    data = _report_data(fit.data, T, invert, fit.dropped, (source, src.format, fit.counts[0]),
+                        (target, tgt.format, fit.counts[1]), crs, correspondences, weights)
     report = AlignReport(data=data, result=fit.transform, transform=T, warnings=warnings)
     P, Q = fit.sample
     info = {"identity": False, "source_index": None, "target_index": None, "dropped": fit.dropped}

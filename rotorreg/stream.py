@@ -107,15 +107,15 @@ class NpyChunks:
 
 
 def _readers():
-    from .io import las, ply
+    from .io import e57, las, ply, text
 
-    table = {**las.CHUNKED, **ply.CHUNKED}
+    table = {**las.CHUNKED, **ply.CHUNKED, **text.CHUNKED, **e57.CHUNKED}
     table[".npy"] = NpyChunks
     return table
 
 
 #: What ``--stream`` reads, for messages.
-STREAMABLE = ".las .laz .npy .ply (binary)"
+STREAMABLE = ".las .laz .e57 .npy .ply (binary) .xyz .xyzn .xyzrgb .pts .txt .csv (points, not trajectories)"
 
 
 def why_not_streamable(path) -> str | None:
@@ -133,25 +133,31 @@ def streamable(path) -> bool:
     return why_not_streamable(path) is None
 
 
-def open_chunks(path):
+def open_chunks(path, selection=None):
     """Open a file for reading its points in chunks: an object with ``count``, ``chunks(size)``
-    (yielding ``(k, 3)`` float64 in file order) and ``close()``."""
+    (yielding ``(k, 3)`` float64 in file order), ``raw_chunks(size)`` (yielding ``(rows, scale_offset)``:
+    :func:`_float`) and ``close()``. ``selection``: an E57 file's ``{"scan": index or None, "frame": ...}``."""
     p = check_readable(path)
     reader = _readers().get(p.suffix.lower())
     if reader is None:
         raise FileError(p, f"cannot be read in chunks (--stream reads {', '.join(sorted(_readers()))})")
-    return reader(p)
+    return reader(p, **selection) if selection and p.suffix.lower() == ".e57" else reader(p)
 
 
 def point_count(path) -> int | None:
-    """The number of points of a streamable file from its header alone, else ``None``."""
-    if not streamable(path):
+    """The number of points of a streamable file from its header alone, else ``None`` (a text table has no
+    header count: reading it is parsing it)."""
+    from .io import text
+
+    if not streamable(path) or _readers().get(Path(os.fspath(path)).suffix.lower()) is text.TextChunks:
         return None
+    from .errors import RotorregError
+
     try:
         with open_chunks(path) as r:
             return r.count
-    except FileError:
-        return None          # the in-memory loader reports it
+    except RotorregError:
+        return None          # the in-memory loader reports it (an E57 of several scans: --scan)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -294,11 +300,11 @@ class _Pairs:
     """The pairs of two files in chunks ``(P, Q, w, first pair index)``, by index or through correspondences
     (then gathered once, on the first pass)."""
 
-    def __init__(self, source, target, si, ti, weights, size):
+    def __init__(self, source, target, si, ti, weights, size, selections=(None, None)):
         self.source, self.target, self.weights, self.size = source, target, weights, size
-        self.a, self.b = _Replay(open_chunks(source)), None
+        self.a, self.b = _Replay(open_chunks(source, selections[0])), None
         try:
-            self.b = _Replay(open_chunks(target))
+            self.b = _Replay(open_chunks(target, selections[1]))
         except BaseException:
             self.a.close()
             raise
@@ -440,7 +446,8 @@ def _clean(P, Q, w, start, source, target, drop_invalid):
 
 
 def fit_streamed(source, target, *, correspondences=None, weights=None, scale=False, method="rotor",
-                 drop_invalid=False, allow_degenerate=False, sample_points=1_000_000, size=CHUNK) -> StreamFit:
+                 drop_invalid=False, allow_degenerate=False, sample_points=1_000_000, size=CHUNK,
+                 selections=(None, None)) -> StreamFit:
     """Register two streamable files in two passes over their chunks (module docstring).
 
     Parameters
@@ -453,6 +460,8 @@ def fit_streamed(source, target, *, correspondences=None, weights=None, scale=Fa
         As in :func:`rotorreg.pipeline.align_files`.
     sample_points : int
         At most this many pairs are kept (evenly spaced) in ``StreamFit.sample``.
+    selections : (dict or None, dict or None)
+        The source's and the target's E57 scan and frame (``{"scan": ..., "frame": ...}``).
 
     Returns
     -------
@@ -463,7 +472,7 @@ def fit_streamed(source, target, *, correspondences=None, weights=None, scale=Fa
     InputError, FileError, DegenerateError
         As the in-memory path does.
     """
-    pairs = _Pairs(source, target, None, None, None, size)
+    pairs = _Pairs(source, target, None, None, None, size, selections)
     try:
         return _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_degenerate, sample_points)
     finally:
@@ -563,4 +572,6 @@ def _fit(pairs, correspondences, weights, scale, method, drop_invalid, allow_deg
                            "iterations": int(est.iterations)}
     data["method"] = method
     data["streamed"] = True
-    return StreamFit(T, data, (Ps, Qs), dropped, float(est.gap))
+    fit = StreamFit(T, data, (Ps, Qs), dropped, float(est.gap))
+    fit.counts = counts
+    return fit

@@ -153,6 +153,74 @@ def test_truncated_or_trailing_files_are_one_line_errors(tmp_path):
     assert r.returncode == 1 and "a.npy" in r.stderr and "trailing" in r.stderr
 
 
+def _text_pair(tmp_path, n=40_000):
+    """Text tables over several blocks: a header, comments, blank lines, CRLF, trailing commas, a PTS count."""
+    P = cloud(n, seed=8)
+    Q = P @ rot(4, (0.1, 0.2, 1.0)).T + [2.0, 1.0, -1.0] + np.random.default_rng(3).normal(0, 0.01, (n, 3))
+    rows = [f"{x:.6f} {y:.6f} {z:.6f} 7 8" for x, y, z in P]
+    rows[500] += "  # a comment"
+    rows.insert(20_000, "")
+    rows.insert(30_000, "# another comment")
+    (tmp_path / "s.xyz").write_text("x y z r g\n" + "\n".join(rows) + "\n")
+    (tmp_path / "t.csv").write_bytes(("".join(f"{x:.6f},{y:.6f},{z:.6f},\r\n" for x, y, z in Q)).encode())
+    (tmp_path / "t.pts").write_text(f"{n}\n" + "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in Q))
+    return tmp_path / "s.xyz", tmp_path / "t.csv", tmp_path / "t.pts"
+
+
+def test_text_tables_streamed_equal_in_memory(tmp_path):
+    s, t, pts = _text_pair(tmp_path)
+    for target in (t, pts):
+        a = json.loads(run("align", s, target, "--json", "--no-stream").stdout)
+        b = json.loads(run("align", s, target, "--json", "--stream").stdout)
+        _compare(a, b)
+        assert b["metrics"]["n"] == 40_000 and b["source"]["points"] == 40_000
+
+
+def test_text_errors_streamed_are_the_loaders_errors(tmp_path):
+    s, t, pts = _text_pair(tmp_path)
+    lines = s.read_text().splitlines(keepends=True)
+    lines[35_000] = "1.0 2.0 x3\n"                           # in a later block: the row-by-row reader names it
+    (tmp_path / "bad.xyz").write_text("".join(lines))
+    (tmp_path / "bad.pts").write_text("39999\n" + pts.read_text().split("\n", 1)[1])
+    lines = t.read_text().splitlines(keepends=True)
+    lines[30_000] = "1.0,2.0,3.0,4.0\n"
+    (tmp_path / "bad.csv").write_text("".join(lines))
+    for bad, other in ((tmp_path / "bad.xyz", t), (tmp_path / "bad.pts", s), (tmp_path / "bad.csv", s)):
+        a = run("align", "--no-stream", bad, other, ok=False)
+        b = run("align", "--stream", bad, other, ok=False)
+        assert a.returncode == b.returncode == 1, (a.stderr, b.stderr)
+        assert len(b.stderr.strip().splitlines()) == 1 and bad.name in b.stderr, b.stderr
+        if bad.suffix != ".pts":
+            assert a.stderr == b.stderr
+    tum = tmp_path / "traj.txt"
+    tum.write_text("".join(f"{i} 1 2 3 0 0 0 1\n" for i in range(10)))
+    r = run("align", "--stream", tum, tum, ok=False)
+    assert r.returncode == 2 and "traj.txt" in r.stderr and "trajectory" in r.stderr
+
+
+PUMP = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "pye57" / "pumpAVisualReferenceImage.e57"
+
+
+@pytest.mark.parametrize("frame", ["world", "scan"])
+def test_e57_streamed_equals_in_memory(tmp_path, frame):
+    pytest.importorskip("pye57")
+    if not PUMP.exists():
+        pytest.skip(f"{PUMP} is absent")
+    from rotorreg.io import e57 as re57
+    from rotorreg.transform import Transform
+
+    re57.write_moved(PUMP, tmp_path / "moved.e57", Transform(rot(20, (1, 1, 1)), [1.0, 2.0, 3.0]), frame=frame)
+    args = ("align", PUMP, tmp_path / "moved.e57", "--json", "--e57-frame", frame)
+    a = json.loads(run(*args, "--no-stream").stdout)
+    b = json.loads(run(*args, "--stream").stdout)
+    _compare(a, b, offset=100.0)
+    if frame == "world":
+        assert np.abs(np.array(b["rotation"]["matrix"]) - rot(20, (1, 1, 1))).max() < 1e-9
+    with re57.E57Chunks(PUMP, frame=frame) as r:            # chunk by chunk: the loader's coordinates, bit for bit
+        streamed = np.concatenate([rows for rows, _ in r.raw_chunks(10_007)])
+    assert np.array_equal(streamed, re57.load_e57(PUMP, frame=frame)[0], equal_nan=True)
+
+
 _PEAK_RUN = """
 import sys
 def peak():
@@ -160,6 +228,8 @@ def peak():
         if line.startswith('VmHWM:'):
             return int(line.split()[1]) / 1024
 import numpy, rotorreg.pipeline, rotorreg.stream, rotorreg.io, rotorreg.io.ply, rotorreg.recording
+if sys.argv[1].endswith('.e57'):
+    import pye57                  # the library's own code and data are not the data's memory
 from rotorreg.pipeline import align_files
 base = peak()
 rep = align_files(sys.argv[1], sys.argv[2], stream=sys.argv[3] == 'stream')
@@ -167,14 +237,23 @@ print(rep.data['metrics']['n'], peak() - base, rep.data['rotation']['matrix'])
 """
 
 
-@pytest.mark.parametrize("suffix", [".ply", ".npy"])
+@pytest.mark.parametrize("suffix", [".ply", ".npy", ".xyz", ".e57"])
 def test_streaming_holds_neither_file(tmp_path, suffix):
-    """3,000,000-point pairs (72 MB a file): streamed, the peak grows by a fraction of one file; in memory, by
-    more than both (measured in fresh processes, VmHWM)."""
-    n = 3_000_000
+    """3,000,000-point pairs (72 MB a file as float64; text: 1,000,000 rows): streamed, the peak grows by a
+    fraction of one file; in memory, by more than both (measured in fresh processes, VmHWM)."""
+    n = 1_000_000 if suffix == ".xyz" else 3_000_000
     P = cloud(n, seed=4)
     Q = P @ rot(5).T + [1.0, 2.0, 3.0]
-    if suffix == ".ply":
+    if suffix == ".e57":
+        pytest.importorskip("pye57")
+        from rotorreg.io import save
+
+        save(tmp_path / "s.e57", P)
+        save(tmp_path / "t.e57", Q)
+    elif suffix == ".xyz":
+        np.savetxt(tmp_path / "s.xyz", P, fmt="%.17g")
+        np.savetxt(tmp_path / "t.xyz", Q, fmt="%.17g")
+    elif suffix == ".ply":
         write_ply(tmp_path / "s.ply", P, extra=False)
         write_ply(tmp_path / "t.ply", Q, extra=False)
     else:
@@ -194,4 +273,6 @@ def test_streaming_holds_neither_file(tmp_path, suffix):
         out[mode] = float(grew)
     assert out["memory"] > 2 * file_mib, f"the in-memory path grew by {out['memory']:.0f} MiB: the test proves nothing"
     # what streaming holds: the residuals for the median (8 bytes a pair up to 4M pairs) and a chunk per file
-    assert out["stream"] < 0.5 * file_mib + 8 * n / 2**20, out
+    # (text: a block of 8 MiB and what numpy's parser makes of it; E57: libE57's reader buffers, about 30 MiB)
+    held = {".xyz": 40, ".e57": file_mib}.get(suffix, 0.5 * file_mib)
+    assert out["stream"] < held + 8 * n / 2**20, out

@@ -171,6 +171,89 @@ def load_e57(p: Path, *, scan=None, frame="world"):
         e57.close()
 
 
+class E57Chunks:
+    """The points of one scan of an E57 file read in chunks (``rotorreg.stream``): libE57's compressed-vector
+    reader filling buffers of ``size`` points at a time, the same coordinates as :func:`load_e57` (spherical
+    converted, invalid points NaN, the scan's pose applied with ``frame="world"``). Each pass decodes the scan
+    again."""
+
+    compressed = False
+
+    def __init__(self, path, *, scan=None, frame="world"):
+        _check_frame(frame)
+        self.path = p = Path(path)
+        self.frame = frame
+        self._e57 = _open(p)
+        try:
+            self.index = index = _pick(p, self._e57, scan)
+            header = self._header = self._e57.get_header(index)
+            fields = set(header.point_fields)
+            self.count = int(header.point_count)
+            if self.count == 0:
+                raise FileError(p, f"scan {index} holds no points")
+            if {"cartesianX", "cartesianY", "cartesianZ"} <= fields:
+                names, state = ["cartesianX", "cartesianY", "cartesianZ"], "cartesianInvalidState"
+            elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= fields:
+                names, state = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"], "sphericalInvalidState"
+            else:
+                raise FileError(p, f"scan {index} has neither cartesianX/Y/Z nor sphericalRange/Azimuth/Elevation "
+                                   f"fields; found: {', '.join(sorted(fields))}")
+            if state in fields:
+                names.append(state)
+            self._names, self._state = names, state
+            self._pose = _pose(header) if frame == "world" else None
+        except BaseException:
+            self._e57.close()
+            raise
+
+    def raw_chunks(self, size: int = 1 << 18):
+        """Yield ``((k, 3) float64, None)`` in file order."""
+        p, names, state, index = self.path, self._names, self._state, self.index
+        k_max = min(size, self.count)
+        try:
+            with _quiet():
+                data, buffers = self._e57.make_buffers(names, k_max)
+                reader = self._header.points.reader(buffers)
+        except Exception as exc:
+            raise FileError(p, f"cannot read the points of scan {index}: {_one_line(exc)}") from exc
+        done = 0
+        try:
+            while done < self.count:
+                try:
+                    with _quiet():
+                        k = reader.read()
+                except Exception as exc:
+                    raise FileError(p, f"cannot read the points of scan {index}: {_one_line(exc)}") from exc
+                if k == 0:
+                    raise FileError(p, f"scan {index} declares {self.count} points, its data holds {done}")
+                pts = np.stack([np.asarray(data[c][:k], dtype=np.float64) for c in names[:3]], axis=1)
+                if names[0] == "sphericalRange":
+                    r, az, el = pts.T
+                    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=1)
+                if state in data:
+                    pts[np.asarray(data[state][:k]) != 0] = np.nan
+                if self._pose is not None:
+                    R, t = self._pose
+                    pts = pts @ R.T + t
+                done += k
+                yield pts, None
+        finally:
+            reader.close()
+
+    def chunks(self, size: int = 1 << 18):
+        for rows, _ in self.raw_chunks(size):
+            yield rows
+
+    def close(self):
+        self._e57.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def read_crs(p: Path, *, frame="world", scan=None) -> dict | None:
     """The file's ``coordinateMetadata`` as a CRS (``None`` when empty, or for a scan's own frame)."""
     if frame == "scan":
@@ -404,3 +487,5 @@ def save_e57(tmp: Path, points: np.ndarray, faces, binary: bool) -> None:
 
 LOADERS = {".e57": load_e57}
 SAVERS = {".e57": save_e57}
+#: Suffix → a chunked reader (``rotorreg.stream``; options ``scan`` and ``frame``).
+CHUNKED = {".e57": E57Chunks}

@@ -11,7 +11,7 @@ from ..errors import FileError
 from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
 from . import trajectory
-from ._common import _data_rows, _format_floats, _parse_rows, _preview, _splice_rows, _text_lines
+from ._common import _data_rows, _delimiter, _format_floats, _parse_rows, _preview, _splice_rows, _text_lines
 
 #: Suffixes whose format says "x y z first, then other columns" (``.xyzn``: then a normal).
 _XYZ_FIRST = (".xyz", ".xyzn", ".xyzrgb", ".pts")
@@ -155,6 +155,166 @@ def _text_saver(delimiter: str, count_line: bool = False):
     return saver
 
 
+# --- reading in chunks (streamed alignment) --------------------------------------------------------
+
+_FIRST_BYTES = 1 << 16      # the first block, read exactly as the loader reads it (header, separator, shape)
+_BLOCK_BYTES = 1 << 23      # later blocks: parsed by numpy's loadtxt, re-read exactly where it refuses one
+
+
+class TextChunks:
+    """A text point table (``.xyz .xyzn .xyzrgb .pts .txt .csv``) read in blocks for a streamed alignment.
+
+    The table is parsed once, when opened, block by block (numpy's C parser, ``np.loadtxt``; a block it
+    refuses, or that holds ``//`` comments, ``_`` or non-ASCII bytes, is read again row by row as the
+    in-memory loader reads it, which names the line at fault), and its x y z are spilled to a temporary file
+    (24 bytes per point, on disk), which the passes read. The same rows as the loader: comments, a header
+    line, blank lines and PTS count lines skipped, the separator of the first data row; ``.xyz``-family:
+    the first three of at least three columns; ``.txt``/``.csv``: exactly three (a trajectory is not
+    streamed).
+    """
+
+    compressed = False
+
+    def __init__(self, path):
+        import tempfile
+
+        self.path = Path(path)
+        self._suffix = self.path.suffix.lower()
+        self._spill = tempfile.TemporaryFile(prefix="rotorreg-text-")
+        try:
+            self.count = self._parse()
+        except BaseException:
+            self._spill.close()
+            raise
+        if self.count == 0:
+            self._spill.close()
+            raise FileError(self.path, "no points: the file holds no data rows")
+
+    @classmethod
+    def why_not(cls, path) -> str | None:
+        """Why ``path`` cannot be streamed (a trajectory), or ``None`` (also when it is unreadable or corrupt)."""
+        p = Path(path)
+        if p.suffix.lower() in _XYZ_FIRST:
+            return None
+        try:
+            with open(p, "rb") as fh:
+                raw = fh.read(_FIRST_BYTES)
+            rows = _data_rows(p, _text_lines(p, raw[:raw.rfind(b"\n") + 1] or raw, "point"))
+            fmt = trajectory.sniff(p, rows[:1], p.suffix.lower())
+        except (OSError, FileError):
+            return None
+        return None if fmt is None else f"holds a {fmt} trajectory, which is aligned in memory (not streamed)"
+
+    def _parse(self) -> int:
+        p, suffix = self.path, self._suffix
+        exact = suffix not in _XYZ_FIRST
+        expected = "3 numeric columns (x y z)" if exact else "at least 3 numeric columns (x y z)"
+        count_lines = suffix == ".pts"
+        total, line0, delim, first_count = 0, 0, None, None
+        with open(p, "rb") as fh:
+            carry, first = b"", True
+            while True:
+                raw = fh.read(_FIRST_BYTES if first else _BLOCK_BYTES)
+                if raw:
+                    block = carry + raw
+                    cut = block.rfind(b"\n") + 1
+                    if cut == 0:
+                        carry = block
+                        continue
+                    block, carry = block[:cut], block[cut:]
+                else:
+                    block, carry = carry, b""
+                    if not block:
+                        break
+                if first:
+                    lines = _text_lines(p, block, "point")
+                    rows = _data_rows(p, lines, count_lines=count_lines)
+                    if exact and trajectory.sniff(p, rows[:1], suffix) is not None:
+                        raise FileError(p, "holds a trajectory, which is aligned in memory (not streamed)")
+                    if count_lines and first_count is None:
+                        first_count = _leading_count(lines)
+                    values, _ = _parse_rows(p, rows, 3, exact, expected)
+                    if rows:                    # else only comments so far: the header may come later
+                        delim = _delimiter(rows[0][1], p, rows[0][0])
+                        first = False
+                else:
+                    values = _fast_rows(block, delim, exact)
+                    if values is None:
+                        lines = block.decode("utf-8", errors="replace").splitlines()
+                        rows = [(line0 + no, s) for no, s in _later_rows(lines, count_lines)]
+                        values, _ = _parse_rows(p, rows, 3, exact, expected)
+                if len(values):
+                    self._spill.write(np.ascontiguousarray(values[:, :3], dtype=np.float64).tobytes())
+                total += len(values)
+                line0 += block.count(b"\n")
+                if not raw:
+                    break
+        if count_lines and first_count is not None and first_count != total:
+            raise FileError(p, f"the PTS header declares {first_count} points, the file holds {total} rows")
+        return total
+
+    def raw_chunks(self, size: int = 1 << 18):
+        """Yield ``((k, 3) float64, None)`` from the spill, in file order."""
+        self._spill.seek(0)
+        buf = np.empty((min(size, self.count), 3))
+        done = 0
+        while done < self.count:
+            k = min(len(buf), self.count - done)
+            self._spill.readinto(memoryview(buf[:k]).cast("B"))
+            done += k
+            yield buf[:k], None
+
+    def chunks(self, size: int = 1 << 18):
+        for rows, _ in self.raw_chunks(size):
+            yield rows.copy()
+
+    def close(self):
+        self._spill.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _leading_count(lines) -> int | None:
+    """The point count on a PTS file's first data line, if that line is one integer."""
+    for line in lines:
+        s = line.strip()
+        if not s or s.startswith(("#", "//")):
+            continue
+        return int(s) if s.isdigit() else None
+    return None
+
+
+def _later_rows(lines, count_lines):
+    """``(line number within the block, text)`` of the data rows after the file's first (no header check)."""
+    for no, line in enumerate(lines, 1):
+        s = line.split("#", 1)[0].strip()
+        if not s or s.startswith("//") or (count_lines and s.isdigit()):
+            continue
+        yield no, s
+
+
+def _fast_rows(block: bytes, delim, exact: bool):
+    """The rows of a block by numpy's C parser, or ``None`` where the row-by-row reader must read it."""
+    import io
+
+    if not block.isascii() or b"_" in block or b"//" in block:
+        return None
+    try:
+        values = np.loadtxt(io.BytesIO(block), dtype=np.float64, delimiter=delim, comments="#", ndmin=2,
+                            usecols=None if exact else (0, 1, 2))
+    except ValueError:
+        return None
+    if values.size == 0:
+        return np.empty((0, 3))
+    if values.shape[1] != 3:
+        return None
+    return values
+
+
 _TEXT = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv")
 LOADERS = {**{s: _text_loader(s) for s in _TEXT}, ".npy": _load_npy, "": _text_loader("")}
 SAVERS = {
@@ -166,5 +326,7 @@ SAVERS = {
 }
 #: Movers by format name (the suffix without its dot; ``text`` for a suffix-less file).
 MOVERS = {**{s[1:]: _move_text(s) for s in _TEXT}, "npy": _move_npy, "text": _move_text("")}
+#: Suffix → a chunked reader (``rotorreg.stream``).
+CHUNKED = {suffix: TextChunks for suffix in _TEXT}
 #: Readers by ``--format`` name.
 FORMAT_LOADERS = {"xyz": _text_loader(".xyz")}
