@@ -14,6 +14,8 @@ files are large; the page cache is warm for both sides alike):
 * LAS (uncompressed copies of both): ``rotorreg align --stream`` against one numpy memory-mapped
   pass over both files (the X/Y/Z integers scaled to float64 and summed).
 
+Wall and CPU time are both printed (the machine may be shared: CPU time is the steadier comparison).
+
 Targets (issue 11): align ≤ 1.3× the floor and ≤ 300 MiB peak RSS; apply ≤ 1.5× laspy's read +
 write; LAS ≤ 2× the memory-mapped pass. Nothing here asserts; the ratios are printed.
 """
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -110,10 +113,15 @@ def _memmap_pass(path: Path) -> float:
     return total
 
 
-def _timed(fn) -> float:
-    t0 = time.perf_counter()
+def _timed(fn) -> tuple[float, float]:
+    """Wall and CPU seconds of ``fn()`` in this process."""
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def _plus(a, b):
+    return a[0] + b[0], a[1] + b[1]
 
 
 # The children are started by a small runner process, itself started first: a child forked straight
@@ -127,14 +135,14 @@ for line in sys.stdin:
     err = proc.stderr.read().decode()
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
-    print(json.dumps({"wall": wall, "rss": usage.ru_maxrss / 1024, "rc": os.waitstatus_to_exitcode(status),
-                      "err": err}), flush=True)
+    print(json.dumps({"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "rss": usage.ru_maxrss / 1024,
+                      "rc": os.waitstatus_to_exitcode(status), "err": err}), flush=True)
 """
 _runner = None
 
 
-def _run(args) -> tuple[float, float]:
-    """Wall seconds and peak RSS (MiB) of a child process."""
+def _run(args) -> tuple[tuple[float, float], float]:
+    """``((wall, CPU) seconds, peak RSS in MiB)`` of a child process."""
     global _runner
     if _runner is None:
         _runner = subprocess.Popen([sys.executable, "-c", _RUNNER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -144,7 +152,7 @@ def _run(args) -> tuple[float, float]:
     out = json.loads(_runner.stdout.readline())
     if out["rc"]:
         raise SystemExit(f"{' '.join(map(str, args))} failed ({out['rc']}): {out['err']}")
-    return out["wall"], out["rss"]
+    return (out["wall"], out["cpu"]), out["rss"]
 
 
 def main(argv=None) -> int:
@@ -159,6 +167,9 @@ def main(argv=None) -> int:
     from rotorreg.transform import Transform
 
     _run([sys.executable, "-c", "pass"])       # start the runner while this process is small
+    # an installed package has its bytecode compiled; an editable checkout under PYTHONDONTWRITEBYTECODE has not
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(ROOT / "rotorreg"), str(ROOT / "cli")],
+                   check=True, stdout=subprocess.DEVNULL)
     folder = a.dir or Path(tempfile.mkdtemp(prefix="rotorreg-survey-bench-"))
     folder.mkdir(parents=True, exist_ok=True)
     src, tgt = folder / "source.laz", folder / "target.laz"
@@ -179,7 +190,7 @@ def main(argv=None) -> int:
     tjson.write_text(json.dumps({"matrix": T.matrix.tolist()}))
     rows = []
 
-    floor = _timed(lambda: _laspy_read(src)) + _timed(lambda: _laspy_read(tgt))
+    floor = _plus(_timed(lambda: _laspy_read(src)), _timed(lambda: _laspy_read(tgt)))
     wall, rss = _run([ROTORREG, "align", "--stream", str(src), str(tgt), "-o", str(folder / "out.json")])
     rows.append(("align LAZ (streamed)", wall, "laspy decompresses both", floor, 1.3, rss))
     out = json.loads((folder / "out.json").read_text())
@@ -197,11 +208,14 @@ def main(argv=None) -> int:
     wall, rss = _run([ROTORREG, "align", "--stream", str(slas), str(tlas), "-o", str(folder / "out_las.json")])
     rows.append(("align LAS (streamed)", wall, "numpy memmap pass, both", mm, 2.0, rss))
 
-    print(f"\n{'case':24s} {'rotorreg':>10s} {'peer':>26s} {'peer time':>10s} {'ratio':>7s} {'target':>7s} "
+    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"\nwall / CPU seconds (CPU: user + system, the child's from wait4, the peer's in this process); "
+          f"load average {load} on {os.cpu_count()} cores")
+    print(f"{'case':24s} {'rotorreg':>16s} {'peer':>26s} {'peer time':>16s} {'ratio wall/CPU':>15s} {'target':>7s} "
           f"{'peak RSS':>10s}")
     for name, mine, peer_name, theirs, target, mem in rows:
-        print(f"{name:24s} {mine:9.2f}s {peer_name:>26s} {theirs:9.2f}s {mine / theirs:7.3f} {'≤' + str(target):>7s} "
-              f"{mem:7.0f} MiB")
+        print(f"{name:24s} {mine[0]:7.2f}/{mine[1]:6.2f}s {peer_name:>26s} {theirs[0]:7.2f}/{theirs[1]:6.2f}s "
+              f"{mine[0] / theirs[0]:7.3f}/{mine[1] / theirs[1]:5.3f} {'≤' + str(target):>7s} {mem:7.0f} MiB")
     print(f"\nrecovered transform: max |M - M_true| = {err:.3g} (target jittered by ±3 integer steps per axis "
           "in the source only; the target is the moved source)")
     if not a.keep and a.dir is None:
