@@ -3,20 +3,26 @@ metrics in a second, never both files in memory.
 
 What the estimators need is the cross-covariance ``B``, the sums of squares and the centroids
 (docs/method.md; :data:`rotorreg.estimators.ESTIMATORS` ``solve(b, spp, sqq, single)``). Here they
-are accumulated chunk by chunk: each chunk is shifted by a provisional centre of its own (the mean of
-a strided sample of it, as the in-memory path does for the whole set, which removes georeferenced
-offsets of ~1e6 before any product), centred exactly, and merged into the running sums with the
-pairwise update of Chan, Golub and LeVeque (1979): ``B ← B + B_c + (W·W_c/(W + W_c)) δp δqᵀ``.
+are accumulated chunk by chunk, by the compiled kernel (``stream_moments`` of ``rotorreg/_kernel/stream.c``:
+blocks of 256 pairs, the first centred at its mean, every later one at the running mean and corrected by
+its residual mean, merged by Welford/Chan updates) straight from the rows as stored (a LAS file's
+integers scaled in its loop), or by the numpy reference :class:`_Moments` where it is not built: each
+chunk shifted by a provisional centre of its own (the mean of a strided sample of it), centred exactly and
+merged with the pairwise update of Chan, Golub and LeVeque (1979): ``B ← B + B_c + (W·W_c/(W + W_c)) δp δqᵀ``.
+Either way a georeferenced offset of ~1e6 is removed before any product.
 
-Readers (:func:`open_chunks`): LAS/LAZ (:class:`rotorreg.io.las.LasChunks`) and ``.npy`` (read in
-chunks from the file, no memory map). Points pair by index, or through a correspondence file: then
+Readers (:func:`open_chunks`, by suffix): LAS (:class:`rotorreg.io.las.LasRecords`, without laspy) and LAZ
+(:class:`rotorreg.io.las.LasChunks`), E57 (:class:`rotorreg.io.e57.E57Chunks`, one scan), binary PLY
+(:class:`rotorreg.io.ply.PlyChunks`), text tables (:class:`rotorreg.io.text.TextChunks`, parsed once and
+spilled) and ``.npy`` (:class:`NpyChunks`). Points pair by index, or through a correspondence file: then
 the paired coordinates are gathered first (one pass over each file; 48 bytes per pair are held, the
 files never). Weights are held (8 bytes per pair).
 
-The second pass computes the residuals ``|q − (sRp + t)|``: RMSE before and after and the maximum
-exactly, the median from the residuals kept in float64 up to :data:`EXACT_MEDIAN_PAIRS` pairs and as
-float32 above (relative error ≤ 6e-8, 4 bytes per pair), and an evenly spaced
-subsample of the pairs for the recording.
+The second pass computes the squared residuals ``|(q − c_q) − sR(p − c_p)|²`` (centred: the data's offset
+does not round them): RMSE before and after and the maximum exactly, the median from the squared residuals
+kept in float64 up to :data:`EXACT_MEDIAN_PAIRS` pairs and as float32 above (4 bytes per pair; relative error
+of the median ≤ 3e-8), selected through a histogram of their top 16 bits, and an evenly spaced subsample of
+the pairs for the recording.
 """
 
 from __future__ import annotations
