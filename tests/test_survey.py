@@ -342,9 +342,15 @@ def test_streamed_with_correspondences_weights_and_small_chunks(tmp_path):
     ref = register(P[pairs[:, 0]], Q[pairs[:, 1]], w)
     assert np.abs(fit.transform.matrix - ref.matrix).max() < 1e-9
     assert fit.data["metrics"]["rmse"] == pytest.approx(ref.rmse, rel=1e-9)
-    # residuals of UTM-sized coordinates carry rounding of eps·|q| (~1e-9 here) whichever pass computes them
-    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)),
-                                                          abs=4 * np.finfo(float).eps * np.abs(Q).max())
+    # the streamed residuals are centred, so they are not rounded at the data's offset (~4e6 here, ulp 9e-10)
+    # as the in-memory ones are: against those to the coordinates' rounding, against an exact oracle tightly
+    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(ref.residuals)), rel=1e-7)
+    T = fit.transform
+    Pl, Ql = (np.asarray(X, dtype=np.longdouble) for X in (P[pairs[:, 0]], Q[pairs[:, 1]]))
+    cp, cq = np.array(fit.data["centroid_source"]), np.array(fit.data["centroid_target"])
+    exact = np.sqrt((((Ql - cq) - (Pl - cp) @ (T.scale * T.rotation.T)) ** 2).sum(axis=1))
+    assert fit.data["metrics"]["median"] == pytest.approx(float(np.median(exact)), rel=1e-12)
+    assert fit.data["metrics"]["max"] == pytest.approx(float(exact.max()), rel=1e-12)
 
 
 def test_streamed_nan_rows_are_an_error_or_dropped(tmp_path):
@@ -364,9 +370,9 @@ def test_stream_refuses_what_it_cannot_do(tmp_path):
     s, t_path, *_ = _pair(tmp_path, n=300, compress=False)
     r = run("align", "--stream", "--robust", "huber", s, t_path, ok=False)
     assert r.returncode == 2 and "--robust" in r.stderr
-    rio.save(tmp_path / "a.ply", las_xyz(laspy.read(str(s))))
-    r = run("align", "--stream", tmp_path / "a.ply", t_path, ok=False)
-    assert r.returncode == 2 and "a.ply" in r.stderr
+    rio.save(tmp_path / "a.obj", las_xyz(laspy.read(str(s))))
+    r = run("align", "--stream", tmp_path / "a.obj", t_path, ok=False)
+    assert r.returncode == 2 and "a.obj" in r.stderr
 
 
 _LIMITED = """
@@ -553,3 +559,28 @@ def test_points_to_e57_keep_nan_points(tmp_path):
     rio.save(tmp_path / "p.e57", P)
     back = rio.load(tmp_path / "p.e57").points
     assert np.isnan(back[7]).all() and np.array_equal(np.delete(back, 7, 0), np.delete(P, 7, 0))
+
+
+def test_uncompressed_las_is_read_without_laspy_as_laspy_reads_it(tmp_path):
+    """LasRecords (the streamed path's reader of uncompressed LAS, no laspy import) gives laspy's coordinates,
+    count and CRS on every real sample, and refuses the bad files LasChunks refuses."""
+    import glob
+
+    files = sorted(glob.glob(str(REAL / "laspy" / "*.las")))
+    assert files
+    for f in files:
+        a, b = rlas.LasChunks(Path(f)), rlas.LasRecords(Path(f))
+        assert a.count == b.count
+        assert np.array_equal(np.concatenate(list(a.chunks(1000))), np.concatenate(list(b.chunks(333))))
+        assert rlas.crs_info(a.header) == rlas.read_crs(Path(f)), f
+    for name in _bad_files(tmp_path):
+        if name.endswith(".las"):
+            with pytest.raises(FileError):
+                rlas.LasRecords(tmp_path / name)
+            with pytest.raises(FileError):
+                rlas.LasChunks(tmp_path / name)
+    code = ("import sys, rotorreg.stream as s; from rotorreg import io; io.read_crs(sys.argv[1]); "
+            "s.fit_streamed(sys.argv[1], sys.argv[1]); print('laspy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "ok.las")], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"
