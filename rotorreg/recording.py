@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import uuid
 import weakref
 from pathlib import Path
@@ -52,6 +53,8 @@ __all__ = [
     "NullRecording",
     "BatchRecording",
     "open_recording",
+    "import_rerun",
+    "preload_rerun",
     "log_alignment",
     "residual_colors",
     "default_up",
@@ -334,6 +337,68 @@ def _even_subsample(n: int, k: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # recordings
 # --------------------------------------------------------------------------------------------------
+class _NoPandas:
+    """An import hook that makes ``import pandas`` fail (see :func:`import_rerun`)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas is not imported for a Rerun recording")
+        return None
+
+
+def import_rerun():
+    """``import rerun``, and keep pyarrow from importing pandas; raises :class:`DependencyError` without rerun.
+
+    pyarrow looks for pandas once per process, at its first ``pa.array`` of a numpy array (every log call
+    makes some), and importing pandas takes ~0.3 s of CPU. Unless pandas is already imported, that first
+    look is made here with ``import pandas`` failing, so pyarrow then takes numpy arrays without it
+    (``pa.Table.from_pandas`` and ``pa.array`` of a pandas object still work). Thread-safe; cheap once done.
+    """
+    try:
+        import rerun as rr
+    except ImportError as e:
+        raise DependencyError(
+            f"writing a Rerun recording needs the `rerun-sdk` package: {_INSTALL_HINT} ({e})") from e
+    global _pyarrow_primed
+    if not _pyarrow_primed:
+        with _import_lock:
+            if not _pyarrow_primed:
+                import sys
+
+                import pyarrow as pa
+
+                hook = None
+                if "pandas" not in sys.modules:
+                    hook = _NoPandas()
+                    sys.meta_path.insert(0, hook)
+                try:
+                    pa.array(np.zeros(1, dtype=np.uint32))
+                finally:
+                    if hook is not None:
+                        sys.meta_path.remove(hook)
+                _pyarrow_primed = True
+    return rr
+
+
+_pyarrow_primed = False
+_import_lock = threading.Lock()
+
+
+def preload_rerun() -> threading.Thread:
+    """Start :func:`import_rerun` in a thread (e.g. while the files load and the fit runs); returns the thread.
+
+    Errors are left for the :class:`Recording` that imports rerun again. Not a daemon thread: an early
+    exit waits for the import to end rather than stopping it half-way."""
+    def run():
+        try:
+            import_rerun()
+        except Exception:  # noqa: BLE001 - reported by the Recording that needs it
+            pass
+    th = threading.Thread(target=run, name="rotorreg-import-rerun")
+    th.start()
+    return th
+
+
 def _abandon(stream, group) -> None:
     """Close the file sink and remove the temporary file (also run if a Recording is never closed)."""
     try:
@@ -374,11 +439,7 @@ class Recording(_ClosedOnExit):
     enabled = True
 
     def __init__(self, path):
-        try:
-            import rerun as rr
-        except ImportError as e:
-            raise DependencyError(
-                f"writing a Rerun recording needs the `rerun-sdk` package: {_INSTALL_HINT} ({e})") from e
+        rr = import_rerun()
         self._rr = rr
         self.path = Path(path)
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())

@@ -629,6 +629,27 @@ def test_import_is_cheap():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
+def test_recording_keeps_pyarrow_from_importing_pandas(tmp_path, known):
+    """pyarrow imports pandas (~0.3 s) at its first numpy array unless told otherwise; pandas still works after."""
+    pytest.importorskip("pandas")
+    code = (
+        "import sys, numpy as np\n"
+        "from rotorreg import Transform\n"
+        "from rotorreg.recording import open_recording, log_alignment, preload_rerun\n"
+        "preload_rerun().join()\n"
+        "assert 'rerun' in sys.modules\n"
+        "P = np.random.default_rng(0).normal(size=(50, 3))\n"
+        f"with open_recording({str(tmp_path / 'a.rrd')!r}) as rec:\n"
+        "    log_alignment(rec, P, P + 1.0, Transform(np.eye(3), [1.0, 1.0, 1.0]))\n"
+        "assert 'pandas' not in sys.modules, 'pandas imported'\n"
+        "import pandas as pd, pyarrow as pa\n"
+        "assert pa.array(pd.Series([1, 2])).to_pylist() == [1, 2]\n"
+        "assert pa.Table.from_pandas(pd.DataFrame({'a': [1]})).num_rows == 1\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, env=_cli_env())
+    assert_verified(tmp_path / "a.rrd")
+
+
 # --------------------------------------------------------------------------------------------------
 # the colour map
 # --------------------------------------------------------------------------------------------------
