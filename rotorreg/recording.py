@@ -65,6 +65,7 @@ __all__ = [
     "FORMAT_UP",
     "DEFAULT_MAX_POINTS",
     "RESIDUAL_RANGE_FRACTION",
+    "RESIDUAL_FLOOR_FRACTION",
     "SOURCE_COLOR",
     "TARGET_COLOR",
     "TARGET_DIM_COLOR",
@@ -72,6 +73,7 @@ __all__ = [
     "OUTLIER_COLOR",
     "LINE_COLOR",
     "NAN_COLOR",
+    "FAILED_COLOR",
 ]
 
 APPLICATION_ID = "rotorreg"
@@ -84,12 +86,16 @@ ALIGNED_COLOR = (33, 145, 140)   # teal: the aligned source at residual 0 (botto
 OUTLIER_COLOR = (255, 0, 255)    # magenta: pairs a robust fit rejected
 LINE_COLOR = (160, 160, 160)     # correspondences
 NAN_COLOR = (128, 128, 128)      # residuals that are NaN
+FAILED_COLOR = (255, 70, 70)     # batch: the label of a pair that failed
 _AXIS_COLORS = ((230, 60, 60), (60, 200, 60), (80, 110, 255))  # x, y, z
 
 #: Largest number of points logged per layer (source, target, aligned); more are evenly subsampled.
 DEFAULT_MAX_POINTS = 1_000_000
 #: The residual colour scale runs from 0 to this fraction of the target's bounding-box diagonal.
 RESIDUAL_RANGE_FRACTION = 0.01
+#: With ``--robust`` it runs to the inlier threshold, but at least to this fraction of the diagonal: on
+#: noise-free data the threshold is at rounding level, and rounding noise must not show as colour.
+RESIDUAL_FLOOR_FRACTION = 1e-4
 
 #: Values of ``up`` (``"+x"`` etc. are accepted too).
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
@@ -723,8 +729,12 @@ class _Pair:
         size = _diagonal(tb) or _diagonal(bounds_st)
         if residual_range is not None:
             self.vmax, self.range_rule = float(residual_range), "given"
-        elif self.robust is not None and self.robust.get("threshold"):
-            self.vmax, self.range_rule = float(self.robust["threshold"]), "the robust inlier threshold"
+        elif self.robust is not None and self.robust.get("threshold") is not None:
+            floor = RESIDUAL_FLOOR_FRACTION * size
+            self.vmax = max(float(self.robust["threshold"]), floor)
+            self.range_rule = ("the robust inlier threshold" if self.vmax > floor else
+                               f"the robust inlier threshold {_fmt(float(self.robust['threshold']))} is below the "
+                               f"floor, {RESIDUAL_FLOOR_FRACTION:.2%} of the target's bounding-box diagonal")
         else:
             self.vmax = RESIDUAL_RANGE_FRACTION * size
             self.range_rule = f"{RESIDUAL_RANGE_FRACTION:.0%} of the target's bounding-box diagonal"
@@ -1223,9 +1233,22 @@ class BatchRecording(_ClosedOnExit):
         return pair.info()
 
     def log_failure(self, step, pair_id, message) -> None:
-        """Record a pair that failed at ``pair = step``: its message in the summary, its layers empty."""
+        """Record a pair that failed at ``pair = step``: its layers empty, ``FAILED`` and the message written
+        in red in both views (where the camera looks: the middle of the pairs so far), the colour scale
+        and the summary."""
         text = f"| | |\n|---|---|\n| pair | {pair_id} (step {int(step)}) |\n| **failed** | {message} |"
-        self._add(step, [("summary", "TextDocument", {"text": [text], "media_type": ["text/markdown"]})])
+        short = " ".join(str(message).split())
+        short = short if len(short) <= 90 else short[:89] + "…"
+        label = f"pair {pair_id} FAILED: {short}"
+        where = np.zeros((1, 3)) if self._lo is None else ((self._lo + self._hi) / 2.0)[None, :]
+        pt = {"positions": where, "labels": [label], "colors": [FAILED_COLOR], "radii": _ui_radius(4.0),
+              "show_labels": [True]}
+        self._add(step, [("summary", "TextDocument", {"text": [text], "media_type": ["text/markdown"]}),
+                         ("scene/labels/before", "Points3D", pt), ("scene/labels/after", "Points3D", pt),
+                         ("residuals/labels", "Points2D", {"positions": np.array([[1.5, -0.5]]),
+                                                           "labels": ["failed: no residuals"],
+                                                           "colors": [FAILED_COLOR], "radii": [0.01],
+                                                           "show_labels": [True]})])
 
     def close(self) -> None:
         """Write the buffered pairs and the layout, finish the file and move it onto ``path``. Idempotent."""

@@ -16,9 +16,11 @@ import pytest
 from rotorreg import DependencyError, FileError, InputError, Transform, register
 from rotorreg.recording import (
     ALIGNED_COLOR,
+    FAILED_COLOR,
     LINE_COLOR,
     NAN_COLOR,
     OUTLIER_COLOR,
+    RESIDUAL_FLOOR_FRACTION,
     RESIDUAL_RANGE_FRACTION,
     SOURCE_COLOR,
     TARGET_COLOR,
@@ -376,11 +378,31 @@ def test_robust_fit_splits_inliers_and_outliers(tmp_path):
     assert [rgb(c) for c in out["Points3D:colors"]] == [OUTLIER_COLOR]
     line_colors = {rgb(c) for c in data["scene/correspondences"]["LineStrips3D:colors"]}
     assert line_colors == {LINE_COLOR, OUTLIER_COLOR}
-    assert info["residual_range"] == pytest.approx(res.robust["threshold"])
+    # noise-free: the threshold is at rounding level (~1e-13), the scale at its floor, the inliers uniform
+    assert res.robust["threshold"] < 1e-10
+    diag = float(np.linalg.norm(target.max(axis=0) - target.min(axis=0)))
+    assert info["residual_range"] == pytest.approx(RESIDUAL_FLOOR_FRACTION * diag)
+    assert {rgb(c) for c in inl["Points3D:colors"]} == {ALIGNED_COLOR}
     text = data["summary"]["TextDocument:text"][0]
+    assert "is below the floor, 0.01% of the target's bounding-box diagonal" in text
     assert f"| inliers | {int(res.inliers.sum())} of 400 (tls" in text and "magenta" in text
-    assert data["residuals/labels"]["Points2D:labels"][3] == "outliers"
+    labels = data["residuals/labels"]["Points2D:labels"]
+    assert labels[3] == "outliers" and labels[4:] == ["320", "80"]  # every inlier in the first bar
     assert_verified(path)
+
+
+def test_robust_scale_runs_to_a_threshold_above_the_floor(tmp_path):
+    rng = np.random.default_rng(4)
+    source = rng.normal(size=(400, 3))
+    target = source + 0.01 * rng.normal(size=source.shape)
+    target[::10] += 3.0
+    res = register(source, target, robust="tls")
+    path = tmp_path / "noisy.rrd"
+    with open_recording(path) as rec:
+        info = log_alignment(rec, source, target, res)
+    assert info["residual_range"] == pytest.approx(res.robust["threshold"]) and res.robust["threshold"] > 0.01
+    colors = {rgb(c) for c in read_rrd(path)["scene/aligned/inliers"]["Points3D:colors"]}
+    assert len(colors) > 5  # real noise, under the threshold, shows on the scale
 
 
 def test_max_points_subsamples_every_layer(tmp_path, known):
@@ -461,6 +483,13 @@ def test_batch_recording_of_three_pairs(tmp_path):
     outliers = data["scene/aligned/outliers"]["Points3D:positions"]
     assert len(outliers[1]) == 50 and outliers[0] == outliers[2] == outliers[3] == []
     assert data["scene/source"]["Mesh3D:vertex_positions"][3] == positions[3] == []  # the failed pair: nothing
+    for view in ("before", "after"):        # but FAILED and why, in red, in both views where the camera looks
+        labels = data[f"scene/labels/{view}"]
+        assert labels["Points3D:labels"][3] == ["pair broken FAILED: b.ply: file not found"]
+        assert [rgb(c) for c in labels["Points3D:colors"][3]] == [FAILED_COLOR]
+        assert len(labels["Points3D:labels"][2]) == (2 if view == "before" else 1)    # the mesh pair's names
+    assert data["residuals/labels"]["Points2D:labels"][3] == ["failed: no residuals"]
+    assert data["residuals/bars"]["LineStrips2D:strips"][3] == []
     # the layout: the two views, and time series of the metrics; the time panel open to scrub
     v = views(path)
     assert {cls for cls, _, _ in v.values()} == {"3D", "2D", "TextDocument", "TimeSeries"}
