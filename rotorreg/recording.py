@@ -1063,6 +1063,32 @@ def prepare_batch_pair(source, target, transform, *, max_points=BATCH_MAX_POINTS
     return pair
 
 
+#: Fields every pair of a batch logs with the same value: logged once, static, instead of at every step.
+#: (Rerun: static data of a component hides its data on the timeline, so none of these is ever temporal.)
+_BATCH_STATIC = {
+    ("scene/source", "Points3D"): ("colors", "radii"), ("scene/source", "Mesh3D"): ("albedo_factor",),
+    ("scene/target", "Points3D"): ("colors", "radii"), ("scene/target", "Mesh3D"): ("albedo_factor",),
+    ("scene/aligned", "Points3D"): ("radii",), ("scene/aligned/inliers", "Points3D"): ("radii",),
+    ("scene/aligned/outliers", "Points3D"): ("colors", "radii"), ("scene/correspondences", "LineStrips3D"): ("radii",),
+    ("scene/axes/source", "Arrows3D"): ("colors", "labels"), ("scene/axes/aligned", "Arrows3D"): ("colors", "labels"),
+    ("scene/labels/before", "Points3D"): ("radii", "show_labels"),
+    ("scene/labels/after", "Points3D"): ("radii", "show_labels"),
+    ("residuals/bars", "LineStrips2D"): ("radii",), ("residuals/labels", "Points2D"): ("radii", "show_labels"),
+    ("summary", "TextDocument"): ("media_type",),
+}
+
+
+def _arrow_segments(rr, strips: np.ndarray):
+    """``(n, 2, 3)`` two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (no loop per strip)."""
+    import pyarrow as pa
+
+    kind = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+    flat = pa.array(np.ascontiguousarray(strips, dtype=np.float32).reshape(-1), type=pa.float32())
+    points = pa.FixedSizeListArray.from_arrays(flat, type=kind.value_type)
+    offsets = pa.array(np.arange(0, 2 * len(strips) + 1, 2, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, points, type=kind)
+
+
 class BatchRecording(_ClosedOnExit):
     """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
 
@@ -1101,6 +1127,7 @@ class BatchRecording(_ClosedOnExit):
         self._shift = None
         self._scene = None          # the (up, shift) last logged at `scene`
         self._known: dict = {}      # (path, archetype) -> field names ever logged
+        self._static: set = set()   # ((path, archetype), field) logged static (_BATCH_STATIC)
         self._buf: dict = {}        # (path, archetype) -> {field: [(row, value)]}
         self._steps: list = []
         self._bytes = 0
@@ -1123,9 +1150,17 @@ class BatchRecording(_ClosedOnExit):
         row = len(self._steps)
         self._steps.append(int(step))
         for path, arch, fields in entries:
-            buf = self._buf.setdefault((path, arch), {})
-            names = self._known.setdefault((path, arch), set())
+            key = (path, arch)
+            buf = self._buf.setdefault(key, {})
+            names = self._known.setdefault(key, set())
+            static = _BATCH_STATIC.get(key, ())
             for name, value in fields.items():
+                if name in static:
+                    if (key, name) not in self._static:
+                        self._static.add((key, name))
+                        self._rec._stream.log(path, getattr(self._rr, arch).from_fields(**{name: value}),
+                                              static=True, strict=True)
+                    continue
                 buf.setdefault(name, []).append((row, value))
                 names.add(name)
                 self._bytes += getattr(value, "nbytes", 64)
@@ -1152,6 +1187,8 @@ class BatchRecording(_ClosedOnExit):
         index = [rr.TimeColumn(self.timeline, sequence=steps)]
         segment = [rr.TimeColumn(self.timeline, sequence=self._segment)] if self._segment else None
         for (path, arch), names in self._known.items():
+            if not names:                                  # every field static
+                continue
             buf = self._buf.get((path, arch), {})
             sent = self._sent.setdefault((path, arch), set())
             if segment is not None and names - sent:      # new in this segment: empty at its earlier steps
@@ -1169,6 +1206,8 @@ class BatchRecording(_ClosedOnExit):
                 values = [v for _, v in rows if len(v)]
                 if values and isinstance(values[0], np.ndarray):
                     data = np.concatenate([np.asarray(v) for v in values])
+                    if (arch, name) == ("LineStrips3D", "strips"):   # rerun loops over the strips in Python
+                        data = _arrow_segments(rr, data)
                 else:
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
                 columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))

@@ -53,7 +53,11 @@ def _fitted(rec, invert):
 
     from ..transform import Transform
 
-    T = Transform.from_matrix(np.asarray(rec["matrix"], dtype=np.float64))
+    rot = rec.get("rotation")
+    if isinstance(rot, dict) and "matrix" in rot and "quaternion_wxyz" in rot:   # as written: no checks to redo
+        T = Transform(rot["matrix"], rec["translation"], rec["scale"], rot["quaternion_wxyz"])
+    else:
+        T = Transform.from_matrix(np.asarray(rec["matrix"], dtype=np.float64))
     if invert:                      # the record holds T_source_target; the picture maps source onto target
         T = T.inverse()
     T.rmse = rec["metrics"]["rmse"]
