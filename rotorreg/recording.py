@@ -985,7 +985,7 @@ def _blueprint(rec, *, bounds, up, offset, kinds, batch=False):
     if "Mesh3D" in kinds.get("scene/target", ()):
         dim.append(rr.Mesh3D.from_fields(albedo_factor=TARGET_DIM_COLOR))
     if "Points3D" in kinds.get("scene/target", ()):
-        dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(3.5)))
+        dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(1.25)))
     before = rrb.Spatial3DView(origin="scene", name="before: source (blue), target (orange)", eye_controls=eye,
                                contents=["+ $origin/source", "+ $origin/target", "+ $origin/correspondences",
                                          "+ $origin/axes/source", "+ $origin/labels/before"])

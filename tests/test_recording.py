@@ -238,6 +238,11 @@ def test_point_cloud_alignment_recording(tmp_path, known):
     eyes = [c for e, c in bp.items() if e.endswith("/EyeControls3D")]
     assert len(eyes) == 2 and eyes[0] == eyes[1]
     assert bp["blueprint_panel"]["PanelBlueprint:state"] == [3]  # expanded
+    # in *after* the target's points are dimmed and smaller than the aligned ones (UI radii are negative):
+    # where they coincide the aligned colour stays visible, with the target's dot inside it
+    dim = [c for e, c in bp.items() if "/overrides/scene/target/visualizers/" in e]
+    assert len(dim) == 1 and rgb(dim[0]["Points3D:colors"][0]) == TARGET_DIM_COLOR[:3]
+    assert -dim[0]["Points3D:radii"][0] < -data["scene/aligned"]["Points3D:radii"][0]
 
     from rerun.chunk import RrdReader
 
