@@ -57,6 +57,16 @@ def _wall(args, **kw):
     return time.perf_counter() - t0, proc
 
 
+def _wall_cpu(args, **kw):
+    """``(wall seconds, CPU seconds of the process and every child it waited for, CompletedProcess)``."""
+    import resource
+
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t, proc = _wall(args, **kw)
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return t, (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime), proc
+
+
 def _count(results):
     ok = failed = 0
     with open(results, encoding="utf-8") as fh:
@@ -190,7 +200,9 @@ def bench_batch_recording(echo, quick=False):
     Target (issue 8): on 1,000 pairs of 1,000-point binary PLY files, recording the batch (``--rerun
     b.rrd``) adds at most 20% to the time of the same batch without it, with ``-j 2`` and with
     ``--scheduler`` (a local Dask cluster of 2 single-threaded workers, started before the clock).
-    Wall times of the real executable, best of three, interleaved (one with ``quick``).
+    Wall times of the real executable, best of three, interleaved (one with ``quick``), and CPU times (the
+    batch process and the processes it waited for: with ``-j 2`` its workers; a Dask cluster's workers are
+    not its children, so there it is the batch process alone), less noisy on a shared machine.
     """
     exe = str(Path(sys.executable).with_name("rotorreg"))
     count = 200 if quick else 1000
@@ -201,7 +213,7 @@ def bench_batch_recording(echo, quick=False):
         manifest = make_pairs(tmp, count, n=n, seed=1)
         no_dask = _dask_available()
         engines = {"-j 2": ["-j", "2"]}
-        times, checks = {}, {}
+        times, cpus, checks = {}, {}, {}
         with (_DaskCluster(workers=2) if no_dask is None else _Nothing()) as cluster:
             if no_dask is None:
                 engines["--scheduler"] = ["--scheduler", cluster.address]
@@ -210,9 +222,10 @@ def bench_batch_recording(echo, quick=False):
                     for rec in (False, True):
                         results = tmp / f"results-{len(times)}.jsonl"
                         extra = ["--rerun", str(tmp / "b.rrd")] if rec else []
-                        t, proc = _wall([exe, "batch", str(manifest), "-o", str(results), *args, *extra])
+                        t, cpu, proc = _wall_cpu([exe, "batch", str(manifest), "-o", str(results), *args, *extra])
                         key = (label, rec)
                         times[key] = min(times.get(key, t), t)
+                        cpus[key] = min(cpus.get(key, cpu), cpu)
                         checks[key] = (proc.returncode, _count(results), proc.stderr.strip())
                         results.unlink()
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
@@ -220,8 +233,11 @@ def bench_batch_recording(echo, quick=False):
          f"average {load} at the end; wall times, best of {repeat}, interleaved)")
     for label in engines:
         plain, rec = times[(label, False)], times[(label, True)]
+        c0, c1 = cpus[(label, False)], cpus[(label, True)]
+        whose = "batch process only" if label == "--scheduler" else "with the workers"
         echo(f"  {label:<12} without {plain:.2f} s, with --rerun {rec:.2f} s   recording adds "
-             f"{(rec / plain - 1) * 100:.0f}% (target <= 20%)")
+             f"{(rec / plain - 1) * 100:.0f}% (target <= 20%); CPU {c0:.2f} s -> {c1:.2f} s "
+             f"(+{(c1 / c0 - 1) * 100:.0f}%, {whose})")
     if no_dask is not None:
         echo(f"  --scheduler  not measured: {no_dask}")
     for key, (rc, (ok, failed), err) in checks.items():
