@@ -23,7 +23,8 @@ The scene (:func:`log_alignment`, and one step per pair of :class:`BatchRecordin
 ``scene/correspondences``    ``LineStrips3D`` source → target (subsampled)
 ``scene/axes/source``        ``Arrows3D``: the source frame's axes at the source centroid
 ``scene/axes/aligned``       ``Arrows3D``: the same axes mapped by ``T`` (at the aligned centroid)
-``scene/labels/before|after``  names of the layers, drawn in their colours in each view
+``scene/labels/before|after``  names of the layers, drawn in their colours in each view (batch: a
+                             failed pair's ``FAILED`` and reason, in red)
 ``residuals/bars|scale|ticks``  the colour scale: a histogram of residuals in the colours of
                              ``scene/aligned``, with numbers (a 2D view)
 ``summary``                  ``TextDocument``: a markdown table (transform, metrics, colours)
