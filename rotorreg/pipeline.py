@@ -279,9 +279,6 @@ def align_files(source: PathLike, target: PathLike, *, output: PathLike | None =
         raise UsageError("--refine estimates a rigid transform; it cannot be combined with --scale")
 
     _check_precision(precision)
-    if rerun is not None:                   # import Rerun while the files load and the fit runs
-        from .recording import preload_rerun
-        preload_rerun()
     if use_stream(source, target, stream, robust):
         return _align_streamed(source, target, output=output, matrix_out=matrix_out, aligned=aligned, rerun=rerun,
                                correspondences=correspondences, weights=weights, scale=scale, method=method,

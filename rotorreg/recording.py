@@ -55,7 +55,6 @@ __all__ = [
     "BatchRecording",
     "open_recording",
     "import_rerun",
-    "preload_rerun",
     "log_alignment",
     "residual_colors",
     "default_up",
@@ -359,7 +358,8 @@ def import_rerun():
     pyarrow looks for pandas once per process, at its first ``pa.array`` of a numpy array (every log call
     makes some), and importing pandas takes ~0.3 s of CPU. Unless pandas is already imported, that first
     look is made here with ``import pandas`` failing, so pyarrow then takes numpy arrays without it
-    (``pa.Table.from_pandas`` and ``pa.array`` of a pandas object still work). Thread-safe; cheap once done.
+    (``pa.Table.from_pandas`` and ``pa.array`` of a pandas object still work). Thread-safe (the batch
+    recording imports rerun in a thread); cheap once done.
     """
     try:
         import rerun as rr
@@ -389,21 +389,6 @@ def import_rerun():
 
 _pyarrow_primed = False
 _import_lock = threading.Lock()
-
-
-def preload_rerun() -> threading.Thread:
-    """Start :func:`import_rerun` in a thread (e.g. while the files load and the fit runs); returns the thread.
-
-    Errors are left for the :class:`Recording` that imports rerun again. Not a daemon thread: an early
-    exit waits for the import to end rather than stopping it half-way."""
-    def run():
-        try:
-            import_rerun()
-        except Exception:  # noqa: BLE001 - reported by the Recording that needs it
-            pass
-    th = threading.Thread(target=run, name="rotorreg-import-rerun")
-    th.start()
-    return th
 
 
 def _abandon(stream, group) -> None:

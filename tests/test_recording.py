@@ -669,9 +669,7 @@ def test_recording_keeps_pyarrow_from_importing_pandas(tmp_path, known):
     code = (
         "import sys, numpy as np\n"
         "from rotorreg import Transform\n"
-        "from rotorreg.recording import open_recording, log_alignment, preload_rerun\n"
-        "preload_rerun().join()\n"
-        "assert 'rerun' in sys.modules\n"
+        "from rotorreg.recording import open_recording, log_alignment\n"
         "P = np.random.default_rng(0).normal(size=(50, 3))\n"
         f"with open_recording({str(tmp_path / 'a.rrd')!r}) as rec:\n"
         "    log_alignment(rec, P, P + 1.0, Transform(np.eye(3), [1.0, 1.0, 1.0]))\n"
