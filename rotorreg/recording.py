@@ -23,7 +23,8 @@ The scene (:func:`log_alignment`, and one step per pair of :class:`BatchRecordin
 ``scene/correspondences``    ``LineStrips3D`` source → target (subsampled)
 ``scene/axes/source``        ``Arrows3D``: the source frame's axes at the source centroid
 ``scene/axes/aligned``       ``Arrows3D``: the same axes mapped by ``T`` (at the aligned centroid)
-``scene/labels/before|after``  names of the layers, drawn in their colours in each view
+``scene/labels/before|after``  names of the layers, drawn in their colours in each view (batch: a
+                             failed pair's ``FAILED`` and reason, in red)
 ``residuals/bars|scale|ticks``  the colour scale: a histogram of residuals in the colours of
                              ``scene/aligned``, with numbers (a 2D view)
 ``summary``                  ``TextDocument``: a markdown table (transform, metrics, colours)
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import uuid
 import weakref
 from pathlib import Path
@@ -52,6 +54,7 @@ __all__ = [
     "NullRecording",
     "BatchRecording",
     "open_recording",
+    "import_rerun",
     "log_alignment",
     "residual_colors",
     "default_up",
@@ -62,6 +65,7 @@ __all__ = [
     "FORMAT_UP",
     "DEFAULT_MAX_POINTS",
     "RESIDUAL_RANGE_FRACTION",
+    "RESIDUAL_FLOOR_FRACTION",
     "SOURCE_COLOR",
     "TARGET_COLOR",
     "TARGET_DIM_COLOR",
@@ -69,6 +73,7 @@ __all__ = [
     "OUTLIER_COLOR",
     "LINE_COLOR",
     "NAN_COLOR",
+    "FAILED_COLOR",
 ]
 
 APPLICATION_ID = "rotorreg"
@@ -81,12 +86,16 @@ ALIGNED_COLOR = (33, 145, 140)   # teal: the aligned source at residual 0 (botto
 OUTLIER_COLOR = (255, 0, 255)    # magenta: pairs a robust fit rejected
 LINE_COLOR = (160, 160, 160)     # correspondences
 NAN_COLOR = (128, 128, 128)      # residuals that are NaN
+FAILED_COLOR = (255, 70, 70)     # batch: the label of a pair that failed
 _AXIS_COLORS = ((230, 60, 60), (60, 200, 60), (80, 110, 255))  # x, y, z
 
 #: Largest number of points logged per layer (source, target, aligned); more are evenly subsampled.
 DEFAULT_MAX_POINTS = 1_000_000
 #: The residual colour scale runs from 0 to this fraction of the target's bounding-box diagonal.
 RESIDUAL_RANGE_FRACTION = 0.01
+#: With ``--robust`` it runs to the inlier threshold, but at least to this fraction of the diagonal: on
+#: noise-free data the threshold is at rounding level, and rounding noise must not show as colour.
+RESIDUAL_FLOOR_FRACTION = 1e-4
 
 #: Values of ``up`` (``"+x"`` etc. are accepted too).
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
@@ -334,6 +343,54 @@ def _even_subsample(n: int, k: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # recordings
 # --------------------------------------------------------------------------------------------------
+class _NoPandas:
+    """An import hook that makes ``import pandas`` fail (see :func:`import_rerun`)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("pandas is not imported for a Rerun recording")
+        return None
+
+
+def import_rerun():
+    """``import rerun``, and keep pyarrow from importing pandas; raises :class:`DependencyError` without rerun.
+
+    pyarrow looks for pandas once per process, at its first ``pa.array`` of a numpy array (every log call
+    makes some), and importing pandas takes ~0.3 s of CPU. Unless pandas is already imported, that first
+    look is made here with ``import pandas`` failing, so pyarrow then takes numpy arrays without it
+    (``pa.Table.from_pandas`` and ``pa.array`` of a pandas object still work). Thread-safe (the batch
+    recording imports rerun in a thread); cheap once done.
+    """
+    try:
+        import rerun as rr
+    except ImportError as e:
+        raise DependencyError(
+            f"writing a Rerun recording needs the `rerun-sdk` package: {_INSTALL_HINT} ({e})") from e
+    global _pyarrow_primed
+    if not _pyarrow_primed:
+        with _import_lock:
+            if not _pyarrow_primed:
+                import sys
+
+                import pyarrow as pa
+
+                hook = None
+                if "pandas" not in sys.modules:
+                    hook = _NoPandas()
+                    sys.meta_path.insert(0, hook)
+                try:
+                    pa.array(np.zeros(1, dtype=np.uint32))
+                finally:
+                    if hook is not None:
+                        sys.meta_path.remove(hook)
+                _pyarrow_primed = True
+    return rr
+
+
+_pyarrow_primed = False
+_import_lock = threading.Lock()
+
+
 def _abandon(stream, group) -> None:
     """Close the file sink and remove the temporary file (also run if a Recording is never closed)."""
     try:
@@ -374,11 +431,7 @@ class Recording(_ClosedOnExit):
     enabled = True
 
     def __init__(self, path):
-        try:
-            import rerun as rr
-        except ImportError as e:
-            raise DependencyError(
-                f"writing a Rerun recording needs the `rerun-sdk` package: {_INSTALL_HINT} ({e})") from e
+        rr = import_rerun()
         self._rr = rr
         self.path = Path(path)
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
@@ -662,8 +715,12 @@ class _Pair:
         size = _diagonal(tb) or _diagonal(bounds_st)
         if residual_range is not None:
             self.vmax, self.range_rule = float(residual_range), "given"
-        elif self.robust is not None and self.robust.get("threshold"):
-            self.vmax, self.range_rule = float(self.robust["threshold"]), "the robust inlier threshold"
+        elif self.robust is not None and self.robust.get("threshold") is not None:
+            floor = RESIDUAL_FLOOR_FRACTION * size
+            self.vmax = max(float(self.robust["threshold"]), floor)
+            self.range_rule = ("the robust inlier threshold" if self.vmax > floor else
+                               f"the robust inlier threshold {_fmt(float(self.robust['threshold']))} is below the "
+                               f"floor, {RESIDUAL_FLOOR_FRACTION:.2%} of the target's bounding-box diagonal")
         else:
             self.vmax = RESIDUAL_RANGE_FRACTION * size
             self.range_rule = f"{RESIDUAL_RANGE_FRACTION:.0%} of the target's bounding-box diagonal"
@@ -914,7 +971,7 @@ def _blueprint(rec, *, bounds, up, offset, kinds, batch=False):
     if "Mesh3D" in kinds.get("scene/target", ()):
         dim.append(rr.Mesh3D.from_fields(albedo_factor=TARGET_DIM_COLOR))
     if "Points3D" in kinds.get("scene/target", ()):
-        dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(3.5)))
+        dim.append(rr.Points3D.from_fields(colors=TARGET_DIM_COLOR, radii=rr.Radius.ui_points(1.25)))
     before = rrb.Spatial3DView(origin="scene", name="before: source (blue), target (orange)", eye_controls=eye,
                                contents=["+ $origin/source", "+ $origin/target", "+ $origin/correspondences",
                                          "+ $origin/axes/source", "+ $origin/labels/before"])
@@ -992,6 +1049,32 @@ def prepare_batch_pair(source, target, transform, *, max_points=BATCH_MAX_POINTS
     return pair
 
 
+#: Fields every pair of a batch logs with the same value: logged once, static, instead of at every step.
+#: (Rerun: static data of a component hides its data on the timeline, so none of these is ever temporal.)
+_BATCH_STATIC = {
+    ("scene/source", "Points3D"): ("colors", "radii"), ("scene/source", "Mesh3D"): ("albedo_factor",),
+    ("scene/target", "Points3D"): ("colors", "radii"), ("scene/target", "Mesh3D"): ("albedo_factor",),
+    ("scene/aligned", "Points3D"): ("radii",), ("scene/aligned/inliers", "Points3D"): ("radii",),
+    ("scene/aligned/outliers", "Points3D"): ("colors", "radii"), ("scene/correspondences", "LineStrips3D"): ("radii",),
+    ("scene/axes/source", "Arrows3D"): ("colors", "labels"), ("scene/axes/aligned", "Arrows3D"): ("colors", "labels"),
+    ("scene/labels/before", "Points3D"): ("radii", "show_labels"),
+    ("scene/labels/after", "Points3D"): ("radii", "show_labels"),
+    ("residuals/bars", "LineStrips2D"): ("radii",), ("residuals/labels", "Points2D"): ("radii", "show_labels"),
+    ("summary", "TextDocument"): ("media_type",),
+}
+
+
+def _arrow_segments(rr, strips: np.ndarray):
+    """``(n, 2, 3)`` two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (no loop per strip)."""
+    import pyarrow as pa
+
+    kind = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+    flat = pa.array(np.ascontiguousarray(strips, dtype=np.float32).reshape(-1), type=pa.float32())
+    points = pa.FixedSizeListArray.from_arrays(flat, type=kind.value_type)
+    offsets = pa.array(np.arange(0, 2 * len(strips) + 1, 2, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, points, type=kind)
+
+
 class BatchRecording(_ClosedOnExit):
     """One recording of many aligned pairs: one step per pair on the ``pair`` timeline.
 
@@ -1030,6 +1113,7 @@ class BatchRecording(_ClosedOnExit):
         self._shift = None
         self._scene = None          # the (up, shift) last logged at `scene`
         self._known: dict = {}      # (path, archetype) -> field names ever logged
+        self._static: set = set()   # ((path, archetype), field) logged static (_BATCH_STATIC)
         self._buf: dict = {}        # (path, archetype) -> {field: [(row, value)]}
         self._steps: list = []
         self._bytes = 0
@@ -1052,9 +1136,17 @@ class BatchRecording(_ClosedOnExit):
         row = len(self._steps)
         self._steps.append(int(step))
         for path, arch, fields in entries:
-            buf = self._buf.setdefault((path, arch), {})
-            names = self._known.setdefault((path, arch), set())
+            key = (path, arch)
+            buf = self._buf.setdefault(key, {})
+            names = self._known.setdefault(key, set())
+            static = _BATCH_STATIC.get(key, ())
             for name, value in fields.items():
+                if name in static:
+                    if (key, name) not in self._static:
+                        self._static.add((key, name))
+                        self._rec._stream.log(path, getattr(self._rr, arch).from_fields(**{name: value}),
+                                              static=True, strict=True)
+                    continue
                 buf.setdefault(name, []).append((row, value))
                 names.add(name)
                 self._bytes += getattr(value, "nbytes", 64)
@@ -1081,6 +1173,8 @@ class BatchRecording(_ClosedOnExit):
         index = [rr.TimeColumn(self.timeline, sequence=steps)]
         segment = [rr.TimeColumn(self.timeline, sequence=self._segment)] if self._segment else None
         for (path, arch), names in self._known.items():
+            if not names:                                  # every field static
+                continue
             buf = self._buf.get((path, arch), {})
             sent = self._sent.setdefault((path, arch), set())
             if segment is not None and names - sent:      # new in this segment: empty at its earlier steps
@@ -1098,6 +1192,8 @@ class BatchRecording(_ClosedOnExit):
                 values = [v for _, v in rows if len(v)]
                 if values and isinstance(values[0], np.ndarray):
                     data = np.concatenate([np.asarray(v) for v in values])
+                    if (arch, name) == ("LineStrips3D", "strips"):   # rerun loops over the strips in Python
+                        data = _arrow_segments(rr, data)
                 else:
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
                 columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
@@ -1162,9 +1258,22 @@ class BatchRecording(_ClosedOnExit):
         return pair.info()
 
     def log_failure(self, step, pair_id, message) -> None:
-        """Record a pair that failed at ``pair = step``: its message in the summary, its layers empty."""
+        """Record a pair that failed at ``pair = step``: its layers empty, ``FAILED`` and the message written
+        in red in both views (where the camera looks: the middle of the pairs so far), the colour scale
+        and the summary."""
         text = f"| | |\n|---|---|\n| pair | {pair_id} (step {int(step)}) |\n| **failed** | {message} |"
-        self._add(step, [("summary", "TextDocument", {"text": [text], "media_type": ["text/markdown"]})])
+        short = " ".join(str(message).split())
+        short = short if len(short) <= 90 else short[:89] + "…"
+        label = f"pair {pair_id} FAILED: {short}"
+        where = np.zeros((1, 3)) if self._lo is None else ((self._lo + self._hi) / 2.0)[None, :]
+        pt = {"positions": where, "labels": [label], "colors": [FAILED_COLOR], "radii": _ui_radius(4.0),
+              "show_labels": [True]}
+        self._add(step, [("summary", "TextDocument", {"text": [text], "media_type": ["text/markdown"]}),
+                         ("scene/labels/before", "Points3D", pt), ("scene/labels/after", "Points3D", pt),
+                         ("residuals/labels", "Points2D", {"positions": np.array([[1.5, -0.5]]),
+                                                           "labels": ["failed: no residuals"],
+                                                           "colors": [FAILED_COLOR], "radii": [0.01],
+                                                           "show_labels": [True]})])
 
     def close(self) -> None:
         """Write the buffered pairs and the layout, finish the file and move it onto ``path``. Idempotent."""

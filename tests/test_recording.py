@@ -16,9 +16,11 @@ import pytest
 from rotorreg import DependencyError, FileError, InputError, Transform, register
 from rotorreg.recording import (
     ALIGNED_COLOR,
+    FAILED_COLOR,
     LINE_COLOR,
     NAN_COLOR,
     OUTLIER_COLOR,
+    RESIDUAL_FLOOR_FRACTION,
     RESIDUAL_RANGE_FRACTION,
     SOURCE_COLOR,
     TARGET_COLOR,
@@ -236,6 +238,11 @@ def test_point_cloud_alignment_recording(tmp_path, known):
     eyes = [c for e, c in bp.items() if e.endswith("/EyeControls3D")]
     assert len(eyes) == 2 and eyes[0] == eyes[1]
     assert bp["blueprint_panel"]["PanelBlueprint:state"] == [3]  # expanded
+    # in *after* the target's points are dimmed and smaller than the aligned ones (UI radii are negative):
+    # where they coincide the aligned colour stays visible, with the target's dot inside it
+    dim = [c for e, c in bp.items() if "/overrides/scene/target/visualizers/" in e]
+    assert len(dim) == 1 and rgb(dim[0]["Points3D:colors"][0]) == TARGET_DIM_COLOR[:3]
+    assert -dim[0]["Points3D:radii"][0] < -data["scene/aligned"]["Points3D:radii"][0]
 
     from rerun.chunk import RrdReader
 
@@ -376,11 +383,31 @@ def test_robust_fit_splits_inliers_and_outliers(tmp_path):
     assert [rgb(c) for c in out["Points3D:colors"]] == [OUTLIER_COLOR]
     line_colors = {rgb(c) for c in data["scene/correspondences"]["LineStrips3D:colors"]}
     assert line_colors == {LINE_COLOR, OUTLIER_COLOR}
-    assert info["residual_range"] == pytest.approx(res.robust["threshold"])
+    # noise-free: the threshold is at rounding level (~1e-13), the scale at its floor, the inliers uniform
+    assert res.robust["threshold"] < 1e-10
+    diag = float(np.linalg.norm(target.max(axis=0) - target.min(axis=0)))
+    assert info["residual_range"] == pytest.approx(RESIDUAL_FLOOR_FRACTION * diag)
+    assert {rgb(c) for c in inl["Points3D:colors"]} == {ALIGNED_COLOR}
     text = data["summary"]["TextDocument:text"][0]
+    assert "is below the floor, 0.01% of the target's bounding-box diagonal" in text
     assert f"| inliers | {int(res.inliers.sum())} of 400 (tls" in text and "magenta" in text
-    assert data["residuals/labels"]["Points2D:labels"][3] == "outliers"
+    labels = data["residuals/labels"]["Points2D:labels"]
+    assert labels[3] == "outliers" and labels[4:] == ["320", "80"]  # every inlier in the first bar
     assert_verified(path)
+
+
+def test_robust_scale_runs_to_a_threshold_above_the_floor(tmp_path):
+    rng = np.random.default_rng(4)
+    source = rng.normal(size=(400, 3))
+    target = source + 0.01 * rng.normal(size=source.shape)
+    target[::10] += 3.0
+    res = register(source, target, robust="tls")
+    path = tmp_path / "noisy.rrd"
+    with open_recording(path) as rec:
+        info = log_alignment(rec, source, target, res)
+    assert info["residual_range"] == pytest.approx(res.robust["threshold"]) and res.robust["threshold"] > 0.01
+    colors = {rgb(c) for c in read_rrd(path)["scene/aligned/inliers"]["Points3D:colors"]}
+    assert len(colors) > 5  # real noise, under the threshold, shows on the scale
 
 
 def test_max_points_subsamples_every_layer(tmp_path, known):
@@ -461,6 +488,13 @@ def test_batch_recording_of_three_pairs(tmp_path):
     outliers = data["scene/aligned/outliers"]["Points3D:positions"]
     assert len(outliers[1]) == 50 and outliers[0] == outliers[2] == outliers[3] == []
     assert data["scene/source"]["Mesh3D:vertex_positions"][3] == positions[3] == []  # the failed pair: nothing
+    for view in ("before", "after"):        # but FAILED and why, in red, in both views where the camera looks
+        labels = data[f"scene/labels/{view}"]
+        assert labels["Points3D:labels"][3] == ["pair broken FAILED: b.ply: file not found"]
+        assert [rgb(c) for c in labels["Points3D:colors"][3]] == [FAILED_COLOR]
+        assert len(labels["Points3D:labels"][2]) == (2 if view == "before" else 1)    # the mesh pair's names
+    assert data["residuals/labels"]["Points2D:labels"][3] == ["failed: no residuals"]
+    assert data["residuals/bars"]["LineStrips2D:strips"][3] == []
     # the layout: the two views, and time series of the metrics; the time panel open to scrub
     v = views(path)
     assert {cls for cls, _, _ in v.values()} == {"3D", "2D", "TextDocument", "TimeSeries"}
@@ -627,6 +661,25 @@ def test_missing_rerun_is_a_dependency_error(tmp_path, monkeypatch):
 def test_import_is_cheap():
     code = "import sys, rotorreg.recording; assert 'rerun' not in sys.modules, 'rerun imported eagerly'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_recording_keeps_pyarrow_from_importing_pandas(tmp_path, known):
+    """pyarrow imports pandas (~0.3 s) at its first numpy array unless told otherwise; pandas still works after."""
+    pytest.importorskip("pandas")
+    code = (
+        "import sys, numpy as np\n"
+        "from rotorreg import Transform\n"
+        "from rotorreg.recording import open_recording, log_alignment\n"
+        "P = np.random.default_rng(0).normal(size=(50, 3))\n"
+        f"with open_recording({str(tmp_path / 'a.rrd')!r}) as rec:\n"
+        "    log_alignment(rec, P, P + 1.0, Transform(np.eye(3), [1.0, 1.0, 1.0]))\n"
+        "assert 'pandas' not in sys.modules, 'pandas imported'\n"
+        "import pandas as pd, pyarrow as pa\n"
+        "assert pa.array(pd.Series([1, 2])).to_pylist() == [1, 2]\n"
+        "assert pa.Table.from_pandas(pd.DataFrame({'a': [1]})).num_rows == 1\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, env=_cli_env())
+    assert_verified(tmp_path / "a.rrd")
 
 
 # --------------------------------------------------------------------------------------------------
