@@ -262,24 +262,49 @@ def bench_robust(echo, quick=False):
     return rows
 
 
+def _cpu_interleaved(fns, reps, rounds):
+    """Best CPU time per call (``time.process_time``: all threads of this process, unaffected by other processes'
+    load) of each function, measured in ``rounds`` interleaved rounds of ``reps`` calls each."""
+    best = [float("inf")] * len(fns)
+    for fn in fns:
+        fn()
+    for _ in range(rounds):
+        for k, fn in enumerate(fns):
+            t0 = time.process_time()
+            for _ in range(reps):
+                fn()
+            best[k] = min(best[k], (time.process_time() - t0) / reps)
+    return best
+
+
 def bench_trust(echo, quick=False):
-    """Issue 9: the certificate and the uncertainty add ≤ 5% to ``register`` at N = 1000 and 1e6 (they are
-    computed on first access; here register + .certified + .covariance against register alone); and the
-    Monte Carlo check of the predicted uncertainty (≥ 2,000 trials per geometry)."""
+    """Issue 9: the certificate and the uncertainty add ≤ 5% to ``register`` at N = 1000 and 1e6. The compiled
+    fast path computes them with the fit (rotorreg/_kernel/trust.c); here ``register`` with them and reading
+    ``.certified`` and ``.covariance``, against ``register`` with them switched off, in CPU time, interleaved.
+    Then the Monte Carlo check of the predicted uncertainty (≥ 2,000 trials per geometry)."""
     from scipy.spatial.transform import Rotation
 
+    from rotorreg import registration
+
     rng = np.random.default_rng(0)
-    echo("certificate + uncertainty: register(P, Q) then .certified and .covariance, against register alone")
+    echo("certificate + uncertainty: register(P, Q) + .certified + .covariance, against register(P, Q) without them "
+         "(CPU time, best of interleaved rounds)")
     echo(f"{'N':>9} {'register':>11} {'+ trust':>11} {'extra':>8}")
-    for n in ([1000, 100_000] if quick else [1000, 1_000_000]):
+    for n, reps, rounds in ([(1000, 2000, 10), (100_000, 20, 5)] if quick else
+                            [(1000, 20_000, 25), (1_000_000, 20, 15)]):
         P, Q = _random_pair(n, rng)
-        t_plain = _best(lambda: rotorreg.register(P, Q))
+
+        def plain():
+            registration._TRUST_ON_FAST_PATH = False
+            rotorreg.register(P, Q)
 
         def trusted():
+            registration._TRUST_ON_FAST_PATH = True
             r = rotorreg.register(P, Q)
             return r.certified, r.covariance
 
-        t_trust = _best(trusted)
+        t_plain, t_trust = _cpu_interleaved([plain, trusted], reps, rounds)
+        registration._TRUST_ON_FAST_PATH = True
         echo(f"{n:>9} {_fmt_time(t_plain):>11} {_fmt_time(t_trust):>11} {100 * (t_trust / t_plain - 1):7.1f}%")
     trials = 2000 if quick else 10_000
     n = 40

@@ -6,6 +6,7 @@ Arrays are ``(N, 3)`` or batched ``(..., N, 3)``; computation is in float64.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -33,6 +34,8 @@ METHODS = tuple(ESTIMATORS)
 DEGENERATE_BELOW = 1e-10
 #: ``g_H`` below this: determined, but ill-conditioned (error floor ≈ 2ε/g_H).
 ILL_CONDITIONED_BELOW = 1e-4
+#: The fields of a registration's assessment tuple, in the order of rotorreg/_kernel/trust.c's.
+_TRUST_FIELDS = ("lambda_q", "gap", "certified", "sigma2", "covariance", "rss_from_moments")
 
 _SMALL_N = 20_000       # up to here one (N, 7) Gram product is fastest
 _CHUNK = 16384          # rows per chunk in the large-N pass (two 384 KiB buffers)
@@ -573,10 +576,10 @@ class Registration(Transform):
     @classmethod
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
               centroid_source, centroid_target, source, target, weights, kernel="numpy", moments=None,
-              has_scale=False):
+              has_scale=False, trust=None):
         self = object.__new__(cls)
         self.kernel = kernel
-        self._moments, self._has_scale, self._trust = moments, has_scale, None
+        self._moments, self._has_scale, self._trust = moments, has_scale, trust
         self.rotation = rotation
         self.translation = translation
         self.scale = scale
@@ -590,6 +593,8 @@ class Registration(Transform):
         self._residuals = None
         self.inliers = None
         self.robust = None
+        if trust is not None:       # the compiled fast path's: plain attributes, no property call on reading
+            self.optimality_gap, self.certified, self.covariance = trust[1], trust[2], trust[4]
         return self
 
     @property
@@ -651,42 +656,56 @@ class Registration(Transform):
             self._moments = _moments(self._source, self._target, self._weights, centre=True)
         return self._moments
 
-    def _assessment(self) -> dict:
+    def _assessment(self) -> tuple:
+        """``(lambda_q, gap, certified, sigma2, covariance, rss_from_moments)`` (rotorreg.trust.assess's values): from
+        the compiled fast path, else from rotorreg/_kernel/trust.c (single problems) or rotorreg.trust (batches)."""
         if self._trust is None:
             from .trust import assess
 
             m, w = self._fit_moments, self._weights
             n_used = self.n if w is None else (w > 0).sum(axis=-1)
-            kw = dict(quaternion=self.quaternion, rotation=self.rotation, scale=self.scale,
-                      centroid_source=self.centroid_source, has_scale=self._has_scale)
-            args = (m.b, m.spp, m.sqq, m.total, n_used, m.exp_p, m.exp_q)
-            t = assess(*args, **kw)
-            if not np.all(t["rss_from_moments"]):      # near noise-free: Σ w r² from the residuals
+            single = self._source.ndim == 2
+            kernel = _kernel.compiled() if single else None
+            if kernel is not None:
+                def run(rss=None):
+                    return kernel.trust_assess(m.b, m.spp, m.sqq, m.total, int(n_used), int(m.exp_p), int(m.exp_q),
+                                               self.quaternion, self.rotation, float(self.scale), m.cp,
+                                               bool(self._has_scale), rss)
+            else:
+                def run(rss=None):
+                    t = assess(m.b, m.spp, m.sqq, m.total, n_used, m.exp_p, m.exp_q, quaternion=self.quaternion,
+                               rotation=self.rotation, scale=self.scale, centroid_source=self.centroid_source,
+                               has_scale=self._has_scale, rss=rss)
+                    return tuple(t[k] for k in _TRUST_FIELDS)
+            t = run()
+            if not np.all(t[5]):            # near noise-free: Σ w r² from the residuals
                 r = np.ldexp(self.residuals, -np.asarray(m.exp_q)[..., None])
                 rss = (r * r).sum(axis=-1) if w is None else (w * r * r).sum(axis=-1)
-                t = assess(*args, **kw, rss=rss)
+                t = run(float(rss) if single else rss)
             self._trust = t
         return self._trust
 
     def _scalar(self, v):
         return v.item() if np.ndim(v) == 0 and hasattr(v, "item") else v
 
-    @property
+    # cached on first use (functools.cached_property: later reads are plain attribute reads)
+
+    @functools.cached_property
     def optimality_gap(self):
         """``(μ1 − λ(q)) / (μ1 − μ4)`` of Horn's matrix: 0 when the rotation is globally optimal (rotorreg.trust)."""
-        return self._scalar(self._assessment()["gap"])
+        return self._scalar(self._assessment()[1])
 
-    @property
+    @functools.cached_property
     def certified(self):
         """True where ``λ(q)·I − N`` is positive semidefinite up to rounding: the rotation is the optimum."""
-        return self._scalar(self._assessment()["certified"])
+        return self._scalar(self._assessment()[2])
 
-    @property
+    @functools.cached_property
     def covariance(self) -> np.ndarray:
         """(..., 6, 6) first-order covariance of ``(δθ, t)``: ``δθ`` the small-angle rotation error in the
         target frame (``R_true = exp([δθ]×) R``, radians), ``t`` the translation (data units); isotropic noise
         estimated from the residuals (docs/uncertainty.md). NaN without residual degrees of freedom."""
-        return self._assessment()["covariance"]
+        return self._assessment()[4]
 
     @property
     def noise_sigma(self):
@@ -695,7 +714,7 @@ class Registration(Transform):
         t = self._assessment()
         w = self._weights
         mean_w = 1.0 if w is None else np.asarray(self._fit_moments.total) / (w > 0).sum(axis=-1)
-        return self._scalar(np.sqrt(t["sigma2"] / mean_w))
+        return self._scalar(np.sqrt(t[3] / mean_w))
 
     def uncertainty(self) -> dict | None:
         """The JSON-ready uncertainty of a single problem: ``covariance`` (6×6), ``rotation_deg`` and
@@ -856,6 +875,11 @@ def register(source: ArrayLike, target: ArrayLike, weights: ArrayLike | None = N
     return res
 
 
+#: The compiled fast path computes the certificate and uncertainty with the fit (rotorreg/_kernel/trust.c);
+#: ``benchmarks/bench.py --only trust`` turns this off to time ``register`` without them.
+_TRUST_ON_FAST_PATH = True
+
+
 def _register_fast(source, target, scale, allow_degenerate):
     """One float64 (N, 3) pair without weights: validation, moments, estimate and transform in one call of
     the compiled kernel; ``None`` where the general path must run (no kernel, another input, NaN, sums out of
@@ -864,13 +888,13 @@ def _register_fast(source, target, scale, allow_degenerate):
     if kernel is None or (scale is not True and scale is not False) or \
             (allow_degenerate is not True and allow_degenerate is not False):
         return None
-    out = kernel.register_single(source, target, scale)
+    out = kernel.register_single(source, target, scale, _TRUST_ON_FAST_PATH)
     if out is None or not (allow_degenerate or out[4] >= DEGENERATE_BELOW):
         return None
     R, t, s, q, gap, iterations, cp, cq = out[:8]
     return Registration._make(R, t, s, q, degeneracy=gap, iterations=iterations, method="rotor", centroid_source=cp,
                               centroid_target=cq, source=source, target=target, weights=None, kernel="compiled",
-                              has_scale=scale)
+                              has_scale=scale, trust=out[10])
 
 
 def _register_arrays(P, Q, w, scale, method) -> Registration:

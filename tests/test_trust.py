@@ -266,3 +266,88 @@ def test_covariance_converts_to_open3d_information_matrix():
     J = np.block([[np.eye(3), np.zeros((3, 3))], [K, np.eye(3)]])
     mine = res.noise_sigma ** 2 * np.linalg.inv(J @ res.covariance @ J.T)
     np.testing.assert_allclose(mine, info, rtol=1e-3, atol=1e-3 * np.abs(info).max())
+
+
+# --- the compiled assessment (rotorreg/_kernel/trust.c) against the numpy reference ---------------------------
+
+def _kernel_or_skip():
+    k = rotorreg.kernel.compiled()
+    if k is None:
+        pytest.skip("the compiled kernel is not built (ROTORREG_KERNEL=numpy or no extension)")
+    return k
+
+
+def _problems(rng, count):
+    """Seeded problems across sizes, shapes (planar included), scales and noise down to near noise-free."""
+    for i in range(count):
+        n = int(rng.integers(3, 300))
+        spread = np.array([1.0, 1.0, 0.0]) if i % 7 == 0 else rng.uniform(0.01, 3.0, size=3)
+        P = rng.normal(size=(n, 3)) * spread * 10.0 ** rng.uniform(-3, 3) + rng.normal(size=3) * 10
+        q = O.random_quaternions(rng, 1)[0]
+        sigma = 0.0 if i % 11 == 0 else 10.0 ** rng.uniform(-6, 0)
+        Q = P @ O.quat_to_matrix(q).T + rng.normal(size=3) + sigma * np.abs(P).max() * rng.normal(size=(n, 3))
+        yield i, n, P, Q, bool(i % 3 == 0)
+
+
+def test_compiled_assessment_matches_the_numpy_reference():
+    """trust.c against rotorreg.trust.assess on the same moments: the certificate's verdict always agrees; the gap
+    within 1e-12 where both certify (trust.c reports an upper bound there) and to 1e-9 relative where not; σ² and the
+    covariance to 1e-9 relative plus the rounding the moments' Σ w r² = Sqq − 2sλ + s²Spp amplifies (ε·sums/Σ w r²)."""
+    from rotorreg import registration as reg
+
+    k = _kernel_or_skip()
+    rng = np.random.default_rng(20)
+    uncertified = 0
+    for i, n, P, Q, scale in _problems(rng, 600):
+        res = reg._register_arrays(P, Q, None, scale, "rotor")
+        m = reg._moments(P, Q, None, centre=True)
+        q = res.quaternion
+        if i % 5 == 1:                       # a wrong quaternion, from 1e-8 rad to π off
+            q = O.quat_mul(O.axis_angle_quat(rng.normal(size=3), 10.0 ** rng.uniform(-8, 0.5)), q)
+        R = O.quat_to_matrix(q)
+        r = np.ldexp(np.linalg.norm(Q - res.scale * P @ R.T - (m.cq - res.scale * R @ m.cp), axis=1), -m.exp_q)
+        rss = float(r @ r)
+        ref = assess(m.b, m.spp, m.sqq, m.total, n, m.exp_p, m.exp_q, q, R, res.scale, m.cp, scale, rss=rss)
+        lam, gap, certified, sigma2, cov, _ = k.trust_assess(m.b, m.spp, m.sqq, m.total, n, m.exp_p, m.exp_q, q, R,
+                                                             res.scale, m.cp, scale, rss)
+        assert certified is bool(ref["certified"]), (i, gap, ref["gap"])
+        if certified:
+            assert gap <= CERTIFIED_BELOW and ref["gap"] <= CERTIFIED_BELOW
+        else:
+            uncertified += 1
+            assert gap == pytest.approx(float(ref["gap"]), rel=1e-9, abs=1e-15)
+        s_sc = np.ldexp(res.scale, m.exp_p - m.exp_q)
+        amplify = 1e-15 * (m.sqq + s_sc * s_sc * m.spp) / max(rss, 1e-300)
+        if np.isfinite(ref["sigma2"]):
+            assert sigma2 == pytest.approx(float(ref["sigma2"]), rel=1e-9 + amplify)
+        if i % 5 != 1 and np.isfinite(ref["covariance"]).all():
+            # (for a wrong quaternion the reference works in the basis of the exact eigenvector, trust.c in that of q)
+            np.testing.assert_allclose(cov, ref["covariance"], rtol=0,
+                                       atol=(1e-9 + amplify) * np.abs(ref["covariance"]).max())
+    assert uncertified >= 50
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_fast_path_carries_the_assessment_of_the_reference(scale):
+    """register's compiled fast path computes the certificate and covariance with the fit; the numpy kernel (no fast
+    path, rotorreg.trust) gives the same."""
+    _kernel_or_skip()
+    rng = np.random.default_rng(21)
+    for sigma in (1e-2, 1e-9, 0.0):                 # 1e-9 and 0: Σ r² from the residuals, not the moments
+        P, Q, _, _ = _noisy(rng, n=500, sigma=sigma)
+        fast = rotorreg.register(P, Q, scale=scale)
+        assert fast._trust is not None and fast.kernel == "compiled"
+        try:
+            rotorreg.kernel.select("numpy")
+            ref = rotorreg.register(P, Q, scale=scale)
+        finally:
+            rotorreg.kernel.select("auto")
+        assert ref.kernel == "numpy" and ref._trust is None
+        assert fast.certified is True and ref.certified is True and fast.optimality_gap <= CERTIFIED_BELOW
+        if sigma == 0.0:                    # residuals of exact data are rounding: both tiny, not equal
+            assert np.abs(fast.covariance[:3, :3]).max() < 1e-24 and np.abs(ref.covariance[:3, :3]).max() < 1e-24
+            continue
+        np.testing.assert_allclose(fast.covariance, ref.covariance, rtol=1e-6, atol=1e-6 * np.abs(ref.covariance).max())
+        assert fast.noise_sigma == pytest.approx(ref.noise_sigma, rel=1e-6, abs=1e-300)
+        assert fast.to_dict()["uncertainty"]["rotation_deg"]["worst"] == pytest.approx(
+            ref.to_dict()["uncertainty"]["rotation_deg"]["worst"], rel=1e-6)

@@ -27,6 +27,7 @@
 #include <unistd.h>
 
 #include "kernel.h"
+#include "trust.h"
 
 #define NEWTON_CAP 60
 #define EPS (DBL_EPSILON)
@@ -704,13 +705,14 @@ static PyObject *py_rotor(PyObject *self, PyObject *args)
  * check, moments, estimate and transform in one call. Returns None when the general path must run (wrong
  * type/shape/dtype, N = 0, NaN/Inf, sums out of range): that path then gives the error or the rescaled answer. */
 static const char register_doc[] =
-    "register_single(P, Q, scale) -> None or (R, t, s, q, gap, iterations, cp, cq, mu1, spp)";
+    "register_single(P, Q, scale, trust=True) -> None or (R, t, s, q, gap, iterations, cp, cq, mu1, spp, trust)\n\n"
+    "trust: the certificate and uncertainty tuple of trust.c (None with trust=False).";
 
 static PyObject *py_register_single(PyObject *self, PyObject *args)
 {
     PyObject *po, *qo;
-    int scale;
-    if (!PyArg_ParseTuple(args, "OOp", &po, &qo, &scale)) return NULL;
+    int scale, trust = 1;
+    if (!PyArg_ParseTuple(args, "OOp|p", &po, &qo, &scale, &trust)) return NULL;
     if (!PyArray_CheckExact(po) || !PyArray_CheckExact(qo)) Py_RETURN_NONE;
     PyArrayObject *P = (PyArrayObject *)po, *Q = (PyArrayObject *)qo;
     if (PyArray_NDIM(P) != 2 || PyArray_NDIM(Q) != 2 || PyArray_TYPE(P) != NPY_DOUBLE
@@ -750,7 +752,14 @@ static PyObject *py_register_single(PyObject *self, PyObject *args)
     memcpy(PyArray_DATA(cq), row + O_CQ, 3 * sizeof(double));
     const double *c = row + O_CP, *d = row + O_CQ;
     for (int i = 0; i < 3; i++) tt[i] = d[i] - s * (r[3 * i] * c[0] + r[3 * i + 1] * c[1] + r[3 * i + 2] * c[2]);
-    return Py_BuildValue("NNdNdiNNdd", R, t, s, q, row[O_GAP], (int)row[O_ITS], cp, cq, row[O_MU1], row[O_SPP]);
+    PyObject *tr = Py_None;     /* the certificate and uncertainty (trust.c) */
+    if (!trust)
+        Py_INCREF(tr);
+    else if (!(tr = trust_of_fit(&pr, row + O_B, row[O_SPP], row[O_SQQ], row[O_TOTAL], row + O_Q, r, s, tt, c, scale))) {
+        Py_DECREF(R); Py_DECREF(t); Py_DECREF(q); Py_DECREF(cp); Py_DECREF(cq);
+        return NULL;
+    }
+    return Py_BuildValue("NNdNdiNNddN", R, t, s, q, row[O_GAP], (int)row[O_ITS], cp, cq, row[O_MU1], row[O_SPP], tr);
 }
 
 static PyObject *py_use_moments(PyObject *self, PyObject *args)
@@ -776,6 +785,7 @@ static PyMethodDef methods[] = {
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},
+    {"trust_assess", py_trust_assess, METH_VARARGS, trust_assess_doc},
     {NULL, NULL, 0, NULL},
 };
 
