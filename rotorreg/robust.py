@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 
 from .errors import InputError
 
-__all__ = ["Kernel", "KERNELS", "breakdown_reason", "consensus", "robust_fit", "tightest_fit"]
+__all__ = ["Kernel", "KERNELS", "breakdown_reason", "consensus", "robust_fit", "tightest_fit", "unexplained_fraction"]
 
 _MAX_ITERATIONS = 200
 _GNC_FACTOR = 1.4
@@ -181,10 +181,34 @@ def tightest_fit(P, Q, w_user, solve, fitted, *, fraction=0.05, hypotheses=4096,
 MIN_CONSENSUS = 8
 #: Without a threshold: an inlier fraction below this breaks the median-based estimate's assumption.
 MIN_AUTO_FRACTION = 0.5
+#: A fit that leaves more than this fraction of its inliers' spread unexplained is no better than chance: for pairs
+#: unrelated to each other the best rotation leaves nearly all of it (0.6–0.97 measured at 30–1,500 pairs), a real
+#: alignment about 3σ²/extent² (≤ 1e-3 in tests/test_robust.py's cases); between them, noise half the scan's size.
+MAX_UNEXPLAINED = 0.25
 
 
-def breakdown_reason(r, c, threshold_given, n_used, tightest=None, rounding=0.0) -> str | None:
-    """Why the robust result cannot be trusted, or None: the consensus set is small, or (automatic
+def unexplained_fraction(r, w, P, Q, scale):
+    """``Σ w r² / Σ w (|q − q̄|² + s²|p − p̄|²)`` of a fit with residuals ``r`` and weights ``w`` (``None``: all 1),
+    centroids weighted by ``w``: 0 for a perfect alignment, about 1 for pairs the transform does not relate."""
+    import numpy as np
+
+    w = np.ones(len(r)) if w is None else w
+    total = float(w.sum())
+    top = max(float(np.abs(P).max()), float(np.abs(Q).max()), float(np.max(r)))
+    if not (total > 0 and top > 0):
+        return 0.0
+    e = -math.frexp(top)[1]                 # in units of the data's largest coordinate: no square overflows
+    P, Q, r = np.ldexp(P, e), np.ldexp(Q, e), np.ldexp(r, e)
+    pc = P - (w @ P) / total
+    qc = Q - (w @ Q) / total
+    spread = float(w @ np.einsum("ij,ij->i", qc, qc)) + scale * scale * float(w @ np.einsum("ij,ij->i", pc, pc))
+    return float(w @ (r * r)) / spread if spread > 0 else 0.0
+
+
+def breakdown_reason(r, c, threshold_given, n_used, tightest=None, rounding=0.0, unexplained=0.0) -> str | None:
+    """Why the robust result cannot be trusted, or None: the consensus set is small, or the fit leaves more than
+    :data:`MAX_UNEXPLAINED` of its inliers' spread unexplained (``unexplained``, :func:`unexplained_fraction`:
+    the "inliers" are not related by the transform, as when nearly all pairs are outliers), or (automatic
     threshold) fewer than half the pairs are inliers, or the residuals do not separate into inliers and
     outliers, or (``tightest``, from :func:`tightest_fit`) a model fits 5% of the pairs over 3× tighter.
     A threshold at or below ``rounding`` (noise-free inliers) skips the distribution checks.
@@ -195,6 +219,10 @@ def breakdown_reason(r, c, threshold_given, n_used, tightest=None, rounding=0.0)
     k = int(inl.sum())
     if k < MIN_CONSENSUS:
         return f"only {k} pairs agree within the threshold {c:.6g} (fewer than {MIN_CONSENSUS})"
+    if unexplained > MAX_UNEXPLAINED:
+        return (f"the fit leaves {100 * unexplained:.0f}% of the inliers' spread unexplained (threshold {c:.6g}, {k} of "
+                f"{n_used} pairs inliers): they are not related by one rigid transform, so most pairs are likely "
+                f"outliers; give {'a smaller ' if threshold_given else ''}--inlier-threshold")
     if threshold_given:
         return None
     if k < MIN_AUTO_FRACTION * n_used:
@@ -275,6 +303,9 @@ def robust_fit(fit, w_user=None, *, kernel="tls", inlier_threshold=None, shape=N
     if inlier_threshold is None and minimal is not None and points is not None and n_used >= 6:
         tightest = tightest_fit(points[0], points[1], w_user, minimal, r)
     rounding = 1e-12 * float(np.abs(res._target).max())
+    unexplained = 0.0
+    if points is not None:
+        unexplained = unexplained_fraction(r, w, points[0], points[1], float(res.scale))
     reason = breakdown_reason(r[w_user > 0] if w_user is not None else r, c, inlier_threshold is not None, n_used,
-                              tightest, rounding)
+                              tightest, rounding, unexplained)
     return res, inliers, c, total, {"hypotheses": int(hypotheses), "breakdown": reason}

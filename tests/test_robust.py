@@ -174,3 +174,68 @@ def test_noise_free_inliers_are_not_a_breakdown():
     Q[::5] = rng.uniform(-5, 5, size=(80, 3))
     res = rotorreg.register(P, Q, robust="tls")
     assert res.robust["breakdown"] is None and res.robust["inliers"] == 320
+
+
+def _small_pair(seed, n, outliers):
+    pair = rotorreg_synth.make_pair("torus", n=n, rotation="random", noise=2e-3, outliers=outliers, seed=seed)
+    return pair.source, pair.matched_target(), pair
+
+
+@pytest.mark.parametrize("outliers", [0.95, 0.97, 0.99])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nearly_all_outliers_without_threshold_is_a_breakdown(outliers, seed):
+    """At 95% and more outliers the automatic threshold swallows every pair (the "inliers" are 100%) and the
+    answer is radians off; the unexplained spread (about 0.95 of it) says so."""
+    P, Q, _ = _small_pair(seed, 1500, outliers)
+    with pytest.raises(rotorreg.DegenerateError, match="robust registration broke down: the fit leaves"):
+        rotorreg.register(P, Q, robust="tls")
+    res = rotorreg.register(P, Q, robust="tls", allow_degenerate=True)
+    assert res.well_determined is False and "unexplained" in res.robust["breakdown"]
+
+
+@pytest.mark.parametrize("outliers", [0.8, 0.9, 0.95])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_small_set_breakdown_is_caught(outliers, seed):
+    """30 pairs, most of them outliers: too few for the tighter-model check (8 pairs), caught by the spread."""
+    P, Q, _ = _small_pair(seed, 30, outliers)
+    with pytest.raises(rotorreg.DegenerateError, match="robust registration broke down"):
+        rotorreg.register(P, Q, robust="tls")
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.3, 0.5])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_small_set_without_breakdown_says_nothing(outliers, seed):
+    P, Q, pair = _small_pair(seed, 30, outliers)
+    res = rotorreg.register(P, Q, robust="tls")
+    assert res.robust["breakdown"] is None and res.well_determined
+    assert _rot_angle(res.rotation, pair.transform.rotation) <= 5e-3
+
+
+def test_unexplained_fraction_against_its_definition():
+    from rotorreg.robust import unexplained_fraction
+
+    rng = np.random.default_rng(7)
+    P, Q = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    w = rng.uniform(0.0, 2.0, size=50)
+    r = rng.uniform(0.0, 1.0, size=50)
+    pc, qc = P - w @ P / w.sum(), Q - w @ Q / w.sum()
+    want = (w @ r**2) / (w @ (qc**2).sum(1) + 4.0 * (w @ (pc**2).sum(1)))
+    assert unexplained_fraction(r, w, P, Q, 2.0) == pytest.approx(want, rel=1e-12)
+    assert unexplained_fraction(r * 1e200, w, P * 1e200, Q * 1e200, 2.0) == pytest.approx(want, rel=1e-12)
+
+
+def test_cli_nearly_all_outliers_exits_3(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rotorreg import io
+
+    P, Q, _ = _small_pair(0, 1500, 0.97)
+    io.save(tmp_path / "a.ply", P)
+    io.save(tmp_path / "b.ply", Q)
+    exe = str(Path(sys.executable).with_name("rotorreg"))
+    proc = subprocess.run([exe, "align", tmp_path / "a.ply", tmp_path / "b.ply", "--robust", "tls", "-o",
+                           tmp_path / "t.json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3, proc.stderr
+    assert "unexplained" in proc.stderr and not (tmp_path / "t.json").exists()
