@@ -220,9 +220,9 @@ def breakdown_reason(r, c, threshold_given, n_used, tightest=None, rounding=0.0,
     if k < MIN_CONSENSUS:
         return f"only {k} pairs agree within the threshold {c:.6g} (fewer than {MIN_CONSENSUS})"
     if unexplained > MAX_UNEXPLAINED:
-        return (f"the fit leaves {100 * unexplained:.0f}% of the inliers' spread unexplained (threshold {c:.6g}, {k} of "
-                f"{n_used} pairs inliers): they are not related by one rigid transform, so most pairs are likely "
-                f"outliers; give {'a smaller ' if threshold_given else ''}--inlier-threshold")
+        return (f"the fit leaves {100 * unexplained:.0f}% of the inliers' spread unexplained (threshold {c:.6g}, "
+                f"{k} of {n_used} pairs inliers): they are not related by one rigid transform, so most pairs are "
+                f"likely outliers; give {'a smaller ' if threshold_given else ''}--inlier-threshold")
     if threshold_given:
         return None
     if k < MIN_AUTO_FRACTION * n_used:
