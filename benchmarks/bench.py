@@ -335,7 +335,9 @@ def bench_trust(echo, quick=False):
 def bench_robust_90(echo, quick=False):
     """Issue 9: 90% random outliers among 10,000 pairs, noise within the threshold: consensus + GNC-TLS
     against Open3D's registration_ransac_based_on_correspondence at the same threshold (target ≤ 3× its time
-    at equal or better accuracy)."""
+    at equal or better accuracy). Timed in CPU time of this process (``time.process_time``: every thread, so
+    Open3D's parallel RANSAC counts all the work it does) and in wall time (what a user waits on an idle
+    machine; on a shared one it includes waiting for the cores)."""
     from scipy.spatial.transform import Rotation
 
     o3d = _open3d()
@@ -353,11 +355,11 @@ def bench_robust_90(echo, quick=False):
         Q[bad] = rng.uniform(Q.min(0), Q.max(0), size=(len(bad), 3))
 
         def record(name, fn):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             R, t = fn()
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             rows.setdefault(name, []).append((float(np.linalg.norm(Rotation.from_matrix(R @ R_true.T).as_rotvec())),
-                                              float(np.linalg.norm(t - t_true)), dt))
+                                              float(np.linalg.norm(t - t_true)), dt, dc))
 
         def ours():
             r = rotorreg.register(P, Q, robust="tls", inlier_threshold=0.03)
@@ -379,14 +381,17 @@ def bench_robust_90(echo, quick=False):
 
             record("open3d RANSAC", lambda: ransac(100_000))
             record("open3d 10k its", lambda: ransac(10_000))
-    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'time':>11}")
+    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'wall':>11} {'CPU':>11}")
     for name, vals in rows.items():
         a = np.array(vals)
         echo(f"  {name:<16} {np.median(a[:, 0]):10.2e} / {a[:, 0].max():9.2e} "
-             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11}")
-    if "open3d RANSAC" in rows:
-        ratio = np.median(np.array(rows["rotorreg tls"])[:, 2]) / np.median(np.array(rows["open3d RANSAC"])[:, 2])
-        echo(f"  time ratio rotorreg / open3d = {ratio:.3f} (target <= 3)")
+             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11} "
+             f"{_fmt_time(float(np.median(a[:, 3]))):>11}")
+    for peer in ("open3d RANSAC", "open3d 10k its"):
+        if peer in rows:
+            ours, theirs = np.median(np.array(rows["rotorreg tls"]), axis=0), np.median(np.array(rows[peer]), axis=0)
+            echo(f"  time ratio rotorreg / {peer}: CPU {ours[3] / theirs[3]:.3f}, wall {ours[2] / theirs[2]:.3f} "
+                 "(target <= 3)")
     echo("")
     return rows
 
