@@ -170,8 +170,9 @@ static void assess(const double *b_in, double spp, double sqq, double total, dou
     for (int i = 0; i < 9; i++) m = fabs(b_in[i]) > m ? fabs(b_in[i]) : m;
     int e = 0;
     if (m > 0 && isfinite(m)) frexp(m, &e);
+    int plain = e > -1000 && e < 1000;     /* 2^±e normal: scale by multiplying */
     double b[9], down = pow2(-e), up = pow2(e);
-    for (int i = 0; i < 9; i++) b[i] = b_in[i] * down;
+    for (int i = 0; i < 9; i++) b[i] = plain ? b_in[i] * down : ldexp(b_in[i], -e);
     double nq = 1.0 / sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3]);
     double q[4] = {q_in[0] * nq, q_in[1] * nq, q_in[2] * nq, q_in[3] * nq};
 
@@ -207,7 +208,7 @@ static void assess(const double *b_in, double spp, double sqq, double total, dou
             for (int j = 0; j < 3; j++) M[i][j] = (i == j ? mu1 : 0.0) - C[i][j];
         finite_cov = adj3(M, X, &det);
     }
-    lam *= up;
+    lam = plain ? lam * up : ldexp(lam, e);
 
     /* the noise: sum w r^2 = Sqq - 2 s lambda(q) + s^2 Spp in the moments' units */
     double s_sc = times2(s, exp_p - exp_q);
@@ -221,7 +222,8 @@ static void assess(const double *b_in, double spp, double sqq, double total, dou
     double sigma2 = times2(sigma2_sc, 2 * exp_q);
 
     /* rotation: (2 sigma^2 / s) (mu1 I - C)^-1 = f adj, symmetric */
-    double f = finite_cov ? 2.0 * sigma2_sc / s_sc * down / det : NAN;
+    double f = finite_cov ? 2.0 * sigma2_sc / s_sc / det : NAN;
+    f = plain ? f * down : ldexp(f, -e);
     double c00 = f * X[0][0], c01 = f * X[0][1], c02 = f * X[0][2], c11 = f * X[1][1], c12 = f * X[1][2],
            c22 = f * X[2][2];
     /* translation t = q_bar - s R p_bar: dt = eps_bar + [a]x delta - ds a / s, a = s R p_bar; with A = [a]x:
