@@ -262,24 +262,49 @@ def bench_robust(echo, quick=False):
     return rows
 
 
+def _cpu_interleaved(fns, reps, rounds):
+    """Best CPU time per call (``time.process_time``: all threads of this process, unaffected by other processes'
+    load) of each function, measured in ``rounds`` interleaved rounds of ``reps`` calls each."""
+    best = [float("inf")] * len(fns)
+    for fn in fns:
+        fn()
+    for _ in range(rounds):
+        for k, fn in enumerate(fns):
+            t0 = time.process_time()
+            for _ in range(reps):
+                fn()
+            best[k] = min(best[k], (time.process_time() - t0) / reps)
+    return best
+
+
 def bench_trust(echo, quick=False):
-    """Issue 9: the certificate and the uncertainty add ≤ 5% to ``register`` at N = 1000 and 1e6 (they are
-    computed on first access; here register + .certified + .covariance against register alone); and the
-    Monte Carlo check of the predicted uncertainty (≥ 2,000 trials per geometry)."""
+    """Issue 9: the certificate and the uncertainty add ≤ 5% to ``register`` at N = 1000 and 1e6. The compiled
+    fast path computes them with the fit (rotorreg/_kernel/trust.c); here ``register`` with them and reading
+    ``.certified`` and ``.covariance``, against ``register`` with them switched off, in CPU time, interleaved.
+    Then the Monte Carlo check of the predicted uncertainty (≥ 2,000 trials per geometry)."""
     from scipy.spatial.transform import Rotation
 
+    from rotorreg import registration
+
     rng = np.random.default_rng(0)
-    echo("certificate + uncertainty: register(P, Q) then .certified and .covariance, against register alone")
+    echo("certificate + uncertainty: register(P, Q) + .certified + .covariance, against register(P, Q) without them "
+         "(CPU time, best of interleaved rounds)")
     echo(f"{'N':>9} {'register':>11} {'+ trust':>11} {'extra':>8}")
-    for n in ([1000, 100_000] if quick else [1000, 1_000_000]):
+    for n, reps, rounds in ([(1000, 2000, 10), (100_000, 20, 5)] if quick else
+                            [(1000, 20_000, 25), (1_000_000, 20, 15)]):
         P, Q = _random_pair(n, rng)
-        t_plain = _best(lambda: rotorreg.register(P, Q))
+
+        def plain():
+            registration._TRUST_ON_FAST_PATH = False
+            rotorreg.register(P, Q)
 
         def trusted():
+            registration._TRUST_ON_FAST_PATH = True
             r = rotorreg.register(P, Q)
             return r.certified, r.covariance
 
-        t_trust = _best(trusted)
+        t_plain, t_trust = _cpu_interleaved([plain, trusted], reps, rounds)
+        registration._TRUST_ON_FAST_PATH = True
         echo(f"{n:>9} {_fmt_time(t_plain):>11} {_fmt_time(t_trust):>11} {100 * (t_trust / t_plain - 1):7.1f}%")
     trials = 2000 if quick else 10_000
     n = 40
@@ -310,7 +335,9 @@ def bench_trust(echo, quick=False):
 def bench_robust_90(echo, quick=False):
     """Issue 9: 90% random outliers among 10,000 pairs, noise within the threshold: consensus + GNC-TLS
     against Open3D's registration_ransac_based_on_correspondence at the same threshold (target ≤ 3× its time
-    at equal or better accuracy)."""
+    at equal or better accuracy). Timed in CPU time of this process (``time.process_time``: every thread, so
+    Open3D's parallel RANSAC counts all the work it does) and in wall time (what a user waits on an idle
+    machine; on a shared one it includes waiting for the cores)."""
     from scipy.spatial.transform import Rotation
 
     o3d = _open3d()
@@ -328,11 +355,11 @@ def bench_robust_90(echo, quick=False):
         Q[bad] = rng.uniform(Q.min(0), Q.max(0), size=(len(bad), 3))
 
         def record(name, fn):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             R, t = fn()
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             rows.setdefault(name, []).append((float(np.linalg.norm(Rotation.from_matrix(R @ R_true.T).as_rotvec())),
-                                              float(np.linalg.norm(t - t_true)), dt))
+                                              float(np.linalg.norm(t - t_true)), dt, dc))
 
         def ours():
             r = rotorreg.register(P, Q, robust="tls", inlier_threshold=0.03)
@@ -354,14 +381,17 @@ def bench_robust_90(echo, quick=False):
 
             record("open3d RANSAC", lambda: ransac(100_000))
             record("open3d 10k its", lambda: ransac(10_000))
-    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'time':>11}")
+    echo(f"  {'method':<16} {'rot err (rad)':>22} {'trans err':>22} {'wall':>11} {'CPU':>11}")
     for name, vals in rows.items():
         a = np.array(vals)
         echo(f"  {name:<16} {np.median(a[:, 0]):10.2e} / {a[:, 0].max():9.2e} "
-             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11}")
-    if "open3d RANSAC" in rows:
-        ratio = np.median(np.array(rows["rotorreg tls"])[:, 2]) / np.median(np.array(rows["open3d RANSAC"])[:, 2])
-        echo(f"  time ratio rotorreg / open3d = {ratio:.3f} (target <= 3)")
+             f"{np.median(a[:, 1]):10.2e} / {a[:, 1].max():9.2e} {_fmt_time(float(np.median(a[:, 2]))):>11} "
+             f"{_fmt_time(float(np.median(a[:, 3]))):>11}")
+    for peer in ("open3d RANSAC", "open3d 10k its"):
+        if peer in rows:
+            ours, theirs = np.median(np.array(rows["rotorreg tls"]), axis=0), np.median(np.array(rows[peer]), axis=0)
+            echo(f"  time ratio rotorreg / {peer}: CPU {ours[3] / theirs[3]:.3f}, wall {ours[2] / theirs[2]:.3f} "
+                 "(target <= 3)")
     echo("")
     return rows
 
