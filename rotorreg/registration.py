@@ -546,6 +546,11 @@ def estimate_rotation(source: ArrayLike, target: ArrayLike, weights: ArrayLike |
     >>> np.round(est.quaternion, 12).tolist()
     [0.707106781187, 0.0, 0.0, 0.707106781187]
     """
+    if weights is None and method == "rotor" and (allow_degenerate is True or allow_degenerate is False):
+        kernel = _kernel.compiled()
+        out = None if kernel is None else kernel.estimate(source, target, allow_degenerate)
+        if out is not None:     # one call of the compiled kernel; else the general path (and its errors)
+            return RotationEstimate(out[0], out[1], out[2], out[3], "rotor")
     P, Q, w = _validate(source, target, weights)
     _check_method(method)
     _check_flag("allow_degenerate", allow_degenerate)

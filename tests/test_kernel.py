@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -309,3 +310,44 @@ def test_fast_path_matches_the_general_path(use):
         rotorreg.register(np.zeros((5, 3)) + [0, 0, 1] * np.arange(5)[:, None], np.ones((5, 3)))
     with pytest.raises(rotorreg.InputError, match="NaN"):
         rotorreg.register(np.full((4, 3), np.nan), np.ones((4, 3)))
+
+
+def test_estimate_fast_path_matches_the_general_path(use):
+    """estimate_rotation()'s one-call path (rotor, no weights; single or batched, float64 or float32, any
+    strides) gives what the general compiled path gives; where it cannot answer (degenerate, NaN, N = 0,
+    other inputs) the general path runs and raises the same errors as the numpy reference."""
+    use("compiled")
+    rng = np.random.default_rng(11)
+    P = rng.standard_normal((5, 12, 3))
+    Q = np.einsum("bij,bnj->bni", _rot(rng, 5), P) + 1e-3 * rng.standard_normal((5, 12, 3))
+    big = rng.standard_normal((5, 24, 7))
+    cases = [(P[0], Q[0]), (P, Q), (P.astype(np.float32), Q.astype(np.float32)), (big[:, ::2, 1:4], big[:, 1::2, 4:]),
+             (P[None, :2], Q[None, :2])]
+    for a, b in cases:
+        got = CK.estimate(a, b, False)
+        assert got is not None
+        fast = rotorreg.estimate_rotation(a, b)
+        slow = rotorreg.estimate_rotation(a, b, np.ones(a.shape[-2]))     # weights take the general path
+        assert fast.quaternion.shape == slow.quaternion.shape and fast.matrix.shape == slow.matrix.shape
+        assert np.array_equal(fast.quaternion, got[0]) and np.array_equal(fast.matrix, got[1])
+        assert _angle(fast.matrix, slow.matrix).max() <= 1e-15
+        assert np.allclose(fast.degeneracy, slow.degeneracy, rtol=1e-12, atol=0)
+        assert type(fast.degeneracy) is type(slow.degeneracy) and type(fast.iterations) is type(slow.iterations)
+        assert np.array_equal(fast.iterations, slow.iterations)
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    bad = [(line, line), (np.stack([P[0], line[[0, 1, 2, 3, 4] * 2 + [0, 1]]]), np.stack([Q[0], Q[0]])),
+           (np.full((4, 3), np.nan), np.ones((4, 3))), (np.zeros((0, 3)), np.zeros((0, 3))),
+           (np.ones((4, 3)), np.ones((5, 3))), (np.ones((4, 2)), np.ones((4, 2)))]
+    for a, b in bad:
+        messages = []
+        for k in ("compiled", "numpy"):
+            use(k)
+            with pytest.raises(rotorreg.RotorregError) as info:
+                rotorreg.estimate_rotation(a, b)
+            # g_H of a degenerate problem is rounding noise, different in the two kernels' sums
+            messages.append((type(info.value), re.sub(r"g_H = \S+", "g_H = ...", str(info.value))))
+        assert messages[0] == messages[1]
+    use("compiled")
+    assert CK.estimate(line, line, False) is None
+    est = rotorreg.estimate_rotation(line, line, allow_degenerate=True)
+    assert est.degeneracy < 1e-10 and np.allclose(line @ est.matrix.T, line)

@@ -37,6 +37,7 @@
 #define SQRT3 1.7320508075688772
 #define GAP_RECHECK 1e-4
 #define SVD_BELOW 1e-10
+#define DEGENERATE_BELOW 1e-10 /* registration.DEGENERATE_BELOW */
 
 /* ---------------------------------------------------------------------------------------------------------- */
 /* threads and the moments variant                                                                             */
@@ -599,15 +600,17 @@ static void *batch_job(void *arg)
     return NULL;
 }
 
-static void run_jobs(batch_job_t *jobs, int nt)
+/* fn on each of nt jobs (an array of `size`-byte records): the first on this thread, the others on their own */
+static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int nt)
 {
     pthread_t tid[MAX_THREADS];
     int started[MAX_THREADS] = {0};
-    for (int t = 1; t < nt; t++) started[t] = pthread_create(&tid[t], NULL, batch_job, &jobs[t]) == 0;
-    batch_job(&jobs[0]);
+    char *j = (char *)jobs;
+    for (int t = 1; t < nt; t++) started[t] = pthread_create(&tid[t], NULL, fn, j + t * size) == 0;
+    fn(j);
     for (int t = 1; t < nt; t++) {
         if (started[t]) pthread_join(tid[t], NULL);
-        else batch_job(&jobs[t]);
+        else fn(j + t * size);
     }
 }
 
@@ -664,10 +667,10 @@ static PyObject *py_solve(PyObject *self, PyObject *args)
     }
     if (count * n > 4096) {
         Py_BEGIN_ALLOW_THREADS
-        run_jobs(jobs, nt);
+        run_threads(batch_job, jobs, sizeof jobs[0], nt);
         Py_END_ALLOW_THREADS
     } else {
-        run_jobs(jobs, nt);
+        run_threads(batch_job, jobs, sizeof jobs[0], nt);
     }
     int rescale = 0, ok = 1;
     for (int t = 0; t < nt; t++) {
@@ -753,6 +756,114 @@ static PyObject *py_register_single(PyObject *self, PyObject *args)
     return Py_BuildValue("NNdNdiNNdd", R, t, s, q, row[O_GAP], (int)row[O_ITS], cp, cq, row[O_MU1], row[O_SPP]);
 }
 
+/* The estimate_rotation() fast path: one or a batch of float64/float32 problems without weights, uncentred;
+ * only what the result needs is written (quaternion, matrix, g_H, iterations; no 35-wide rows). */
+typedef struct {
+    PyArrayObject *P, *Q;
+    int nb;
+    npy_intp begin, end;
+    double *q, *R, *gap;
+    npy_int64 *its;
+    int bad, degenerate;
+} estimate_job_t;
+
+static void *estimate_job(void *arg)
+{
+    estimate_job_t *j = (estimate_job_t *)arg;
+    for (npy_intp i = j->begin; i < j->end; i++) {
+        problem_t pr;
+        moments_t m;
+        estimate_t e;
+        problem_at(j->P, j->Q, NULL, j->nb, i, &pr);
+        problem_moments(&pr, 0, &m);
+        double chk[O_WIDTH];
+        memcpy(chk + O_B, m.b, sizeof m.b);
+        chk[O_SPP] = m.spp;
+        chk[O_SQQ] = m.sqq;
+        if (needs_rescale(chk)) {
+            j->bad = 1;
+            continue;
+        }
+        rotor_estimate(m.b, sqrt(m.spp) * sqrt(m.sqq), &e);
+        j->bad |= !e.ok;
+        j->degenerate |= !(e.gap >= DEGENERATE_BELOW);
+        memcpy(j->q + 4 * i, e.q, sizeof e.q);
+        rotation_entries(e.q, j->R + 9 * i);
+        j->gap[i] = e.gap;
+        j->its[i] = e.iterations;
+    }
+    return NULL;
+}
+
+static const char estimate_doc[] =
+    "estimate(P, Q, allow_degenerate) -> None or (quaternion, matrix, g_H, iterations)\n\n"
+    "estimate_rotation(P, Q) (rotor, no weights, no centring) on (..., N, 3) float64 or float32 arrays in one\n"
+    "call. None where the general path must run (another input, N = 0, NaN/Inf, sums out of range, no\n"
+    "positive-definite shift, or g_H < 1e-10 without allow_degenerate): it then gives the error or answer.";
+
+static PyObject *py_estimate(PyObject *self, PyObject *args)
+{
+    PyObject *po, *qo;
+    int allow;
+    if (!PyArg_ParseTuple(args, "OOp", &po, &qo, &allow)) return NULL;
+    if (!PyArray_CheckExact(po) || !PyArray_CheckExact(qo)) Py_RETURN_NONE;
+    PyArrayObject *P = (PyArrayObject *)po, *Q = (PyArrayObject *)qo;
+    int nd = PyArray_NDIM(P);
+    if (nd < 2 || PyArray_NDIM(Q) != nd || !is_real(P) || !is_real(Q) || PyArray_DIM(P, nd - 1) != 3
+        || !PyArray_CompareLists(PyArray_DIMS(P), PyArray_DIMS(Q), nd) || PyArray_DIM(P, nd - 2) == 0
+        || !PyArray_ISNOTSWAPPED(P) || !PyArray_ISNOTSWAPPED(Q) || !PyArray_ISALIGNED(P) || !PyArray_ISALIGNED(Q))
+        Py_RETURN_NONE;
+    int nb = nd - 2;
+    npy_intp dims[NPY_MAXDIMS + 1], count = 1, n = PyArray_DIM(P, nb);
+    for (int d = 0; d < nb; d++) {
+        dims[d] = PyArray_DIM(P, d);
+        count *= dims[d];
+    }
+    if (count == 0) Py_RETURN_NONE;
+    PyArrayObject *qa, *Ra, *ga = NULL, *ia = NULL;
+    double gap1;
+    npy_int64 its1;
+    dims[nb] = 4;
+    qa = (PyArrayObject *)PyArray_SimpleNew(nb + 1, dims, NPY_DOUBLE);
+    dims[nb] = 3;
+    dims[nb + 1] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(nb + 2, dims, NPY_DOUBLE);
+    if (nb > 0) {
+        ga = (PyArrayObject *)PyArray_SimpleNew(nb, dims, NPY_DOUBLE);
+        ia = (PyArrayObject *)PyArray_SimpleNew(nb, dims, NPY_INT64);
+    }
+    if (!qa || !Ra || (nb > 0 && (!ga || !ia))) goto fail;
+    estimate_job_t jobs[MAX_THREADS];
+    int nt = count > 1 ? thread_count(count * n) : 1;
+    if (nt > count) nt = (int)count;
+    for (int t = 0; t < nt; t++) {
+        estimate_job_t j = {P, Q, nb, count * t / nt, count * (t + 1) / nt, PyArray_DATA(qa), PyArray_DATA(Ra),
+                            nb > 0 ? PyArray_DATA(ga) : &gap1, nb > 0 ? PyArray_DATA(ia) : &its1, 0, 0};
+        jobs[t] = j;
+    }
+    if (count * n > 4096) {
+        Py_BEGIN_ALLOW_THREADS
+        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+        Py_END_ALLOW_THREADS
+    } else {
+        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+    }
+    int bad = 0, degenerate = 0;
+    for (int t = 0; t < nt; t++) {
+        bad |= jobs[t].bad;
+        degenerate |= jobs[t].degenerate;
+    }
+    if (bad || (degenerate && !allow)) {
+        Py_DECREF(qa); Py_DECREF(Ra); Py_XDECREF(ga); Py_XDECREF(ia);
+        Py_RETURN_NONE;
+    }
+    if (nb == 0) return Py_BuildValue("NNdL", qa, Ra, gap1, (long long)its1);
+    return Py_BuildValue("NNNN", qa, Ra, ga, ia);
+fail:
+    Py_XDECREF(qa); Py_XDECREF(Ra); Py_XDECREF(ga); Py_XDECREF(ia);
+    return NULL;
+}
+
 static PyObject *py_use_moments(PyObject *self, PyObject *args)
 {
     const char *name;
@@ -776,6 +887,7 @@ static PyMethodDef methods[] = {
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},
+    {"estimate", py_estimate, METH_VARARGS, estimate_doc},
     {NULL, NULL, 0, NULL},
 };
 
