@@ -203,20 +203,46 @@ def test_float32_and_strided_inputs_need_no_copy():
 def test_baseline_and_vector_builds_of_the_moments_agree():
     """moments.c is built for the baseline and (x86) for AVX2+FMA: both give the same moments to rounding."""
     rng = np.random.default_rng(10)
-    P = rng.standard_normal((5, 3000, 3)) + [100.0, 0, -7]
-    Q = P[..., [1, 2, 0]] * 2.0 + 1e-3 * rng.standard_normal(P.shape)
-    W = rng.uniform(size=(5, 3000))
-    best = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
-    try:
-        CK.use_moments("baseline")
-        base = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
-    finally:
-        CK.use_moments("best")
-    for a, b in zip(best, base):
-        scale = np.abs(a[..., :11]).max()
-        assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * scale
-        assert _angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)).max() <= 1e-14
+    for n in (3000, 3001, 1027, 10, 7, 5, 3):       # whole groups of four points and 1-3 left over
+        P = rng.standard_normal((5, n, 3)) + [100.0, 0, -7]
+        Q = P[..., [1, 2, 0]] * 2.0 + 1e-3 * rng.standard_normal(P.shape)
+        W = rng.uniform(size=(5, n))
+        best = [CK.solve(P, Q, w, c, True)[0] for w in (None, W) for c in (True, False)]
+        try:
+            CK.use_moments("baseline")
+            base = [CK.solve(P, Q, w, c, True)[0] for w in (None, W) for c in (True, False)]
+        finally:
+            CK.use_moments("best")
+        for a, b in zip(best, base):
+            scale = np.abs(a[..., :11]).max()
+            assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * scale
+            assert np.abs(a[..., 11:18] - b[..., 11:18]).max() <= 64 * EPS * np.abs(a[..., 11:18]).max()
+            # uncentred at offset 100 the problems are ill-conditioned: the error bound is ~ε/g_H
+            bound = np.maximum(1e-14, 64 * EPS / a[..., 23])
+            assert (_angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)) <= bound).all()
     assert CK.MOMENTS in ("avx2", "baseline")
+
+
+def test_threaded_pass_equals_the_single_thread_pass():
+    """A problem or batch shared between threads (Chan merge of the ranges) gives the single-thread moments
+    to rounding, on a large offset and with weights."""
+    rng = np.random.default_rng(12)
+    P = rng.standard_normal((20_001, 3)) * [1, 2, 3] + 1e6
+    Q = P @ _rot(rng).T + 5 + 1e-3 * rng.standard_normal(P.shape)
+    W = rng.uniform(size=len(P))
+    Pb, Qb = P[:20_000].reshape(2000, 10, 3), Q[:20_000].reshape(2000, 10, 3)
+    one = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)] + [CK.solve(Pb, Qb, None, True, True)[0]]
+    before = CK.threads(1000)
+    try:
+        many = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)] + [CK.solve(Pb, Qb, None, True, True)[0]]
+        fast = CK.estimate(Pb, Qb, True)
+    finally:
+        CK.threads(before)
+    for a, b in zip(one, many):
+        assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * np.abs(a[..., :11]).max()
+        assert np.abs(a[..., 11:17] - b[..., 11:17]).max() <= 4 * EPS * 1e6
+        assert _angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)).max() <= 1e-14
+    assert np.array_equal(fast[1], CK.estimate(Pb, Qb, True)[1])     # per problem: the same bits
 
 
 def test_large_offset_all_paths_agree(use):

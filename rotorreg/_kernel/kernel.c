@@ -42,13 +42,13 @@
 /* ---------------------------------------------------------------------------------------------------------- */
 /* threads and the moments variant                                                                             */
 
-#define PER_THREAD 65536
+static kidx_t per_thread = 65536;   /* points per thread at least (threads(): tests, benchmarks) */
 static long cores = 1;         /* set at import */
 
 int thread_count(kidx_t work)
 {
-    if (work < 2 * PER_THREAD) return 1;
-    kidx_t t = work / PER_THREAD;
+    if (work < 2 * per_thread) return 1;
+    kidx_t t = work / per_thread;
     if (t > cores) t = cores;
     if (t > MAX_THREADS) t = MAX_THREADS;
     return t < 1 ? 1 : (int)t;
@@ -864,6 +864,15 @@ fail:
     return NULL;
 }
 
+static PyObject *py_threads(PyObject *self, PyObject *args)
+{
+    Py_ssize_t n = -1;
+    if (!PyArg_ParseTuple(args, "|n", &n)) return NULL;
+    Py_ssize_t old = per_thread;
+    if (n > 0) per_thread = n;
+    return PyLong_FromSsize_t(old);
+}
+
 static PyObject *py_use_moments(PyObject *self, PyObject *args)
 {
     const char *name;
@@ -884,6 +893,9 @@ static PyMethodDef methods[] = {
     {"use_moments", py_use_moments, METH_VARARGS,
      "use_moments('baseline' | 'best'): the moments loop built for the baseline, or the best the processor runs "
      "(tests)"},
+    {"threads", py_threads, METH_VARARGS,
+     "threads([per_thread]) -> the previous value: a problem or batch is shared between the cores from "
+     "2 * per_thread points (tests, benchmarks)"},
     {"solve", py_solve, METH_VARARGS, solve_doc},
     {"rotor", py_rotor, METH_VARARGS, rotor_doc},
     {"register_single", py_register_single, METH_VARARGS, register_doc},

@@ -28,7 +28,9 @@ void problem_moments_avx2(const problem_t *pr, int centre, moments_t *m);
 /* Threads for `work` points: 1 below a size worth sharing, else up to the cores (kernel.c). */
 int thread_count(kidx_t work);
 
+#ifndef KERNEL_BLOCK
 #define KERNEL_BLOCK 256
+#endif
 #define MAX_THREADS 8
 
 #endif

@@ -48,7 +48,7 @@ static inline const double *block_weights(const problem_t *pr, kidx_t start, kid
 
 /* Sums of one block of k points (columns x, y; weights w or NULL) shifted by a provisional centre (c, d):
  * out = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²]. */
-static void block_sums(kidx_t k, const double *x, const double *y, const double *w, const double *c,
+static void block_sums_plain(kidx_t k, const double *x, const double *y, const double *w, const double *c,
                                 const double *d, double *out)
 {
     const double c0 = c[0], c1 = c[1], c2 = c[2], d0 = d[0], d1 = d[1], d2 = d[2];
@@ -90,6 +90,128 @@ static void block_sums(kidx_t k, const double *x, const double *y, const double 
     out[7] = b00; out[8] = b01; out[9] = b02; out[10] = b10; out[11] = b11; out[12] = b12;
     out[13] = b20; out[14] = b21; out[15] = b22; out[16] = pp; out[17] = qq;
 }
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+
+/* block_sums for AVX2+FMA. Four points (x y z x y z ...) are transposed into three vectors of x, y and z in
+ * registers (three 128-bit loads, three inserts, three shuffles per array); pass 1 shifts (and weights) them,
+ * sums them and their squares and stores them; pass 2 forms the nine entries of B with every accumulator in a
+ * register. The block stays in L1 between the passes. */
+static inline double hsum4(__m256d v)
+{
+    __m128d a = _mm_add_pd(_mm256_castpd256_pd128(v), _mm256_extractf128_pd(v, 1));
+    return _mm_cvtsd_f64(_mm_add_sd(a, _mm_unpackhi_pd(a, a)));
+}
+
+/* x, y, z of points 4g..4g+3 of the rows a (3 doubles each) */
+static inline void load_soa(const double *a, __m256d *X, __m256d *Y, __m256d *Z)
+{
+    __m256d m0 = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(a)), _mm_loadu_pd(a + 6), 1);
+    __m256d m1 = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(a + 2)), _mm_loadu_pd(a + 8), 1);
+    __m256d m2 = _mm256_insertf128_pd(_mm256_castpd128_pd256(_mm_loadu_pd(a + 4)), _mm_loadu_pd(a + 10), 1);
+    *X = _mm256_shuffle_pd(m0, m1, 0xA);
+    *Y = _mm256_shuffle_pd(m0, m2, 0x5);
+    *Z = _mm256_shuffle_pd(m1, m2, 0xA);
+}
+
+/* pass 1 for one array over `full` groups of four points: buf (x4 y4 z4 per group) = wm (a − cen), where wm
+ * is w for the source (weighted) and 1 for the target; S = Σ w (a − cen) per coordinate; returns Σ w |a − cen|² */
+static inline double shift_soa(kidx_t full, const double *a, const double *w, int weigh, const double *cen,
+                               double *buf, double *S)
+{
+    const __m256d C0 = _mm256_set1_pd(cen[0]), C1 = _mm256_set1_pd(cen[1]), C2 = _mm256_set1_pd(cen[2]);
+    __m256d S0 = _mm256_setzero_pd(), S1 = S0, S2 = S0, SQ = S0;
+    for (kidx_t g = 0; g < full; g++) {
+        __m256d X, Y, Z;
+        load_soa(a + 12 * g, &X, &Y, &Z);
+        X = _mm256_sub_pd(X, C0);
+        Y = _mm256_sub_pd(Y, C1);
+        Z = _mm256_sub_pd(Z, C2);
+        if (w) {
+            __m256d wg = _mm256_loadu_pd(w + 4 * g);
+            __m256d VX = _mm256_mul_pd(wg, X), VY = _mm256_mul_pd(wg, Y), VZ = _mm256_mul_pd(wg, Z);
+            SQ = _mm256_add_pd(SQ, _mm256_fmadd_pd(VZ, Z, _mm256_fmadd_pd(VY, Y, _mm256_mul_pd(VX, X))));
+            S0 = _mm256_add_pd(S0, VX);
+            S1 = _mm256_add_pd(S1, VY);
+            S2 = _mm256_add_pd(S2, VZ);
+            if (weigh) {
+                X = VX;
+                Y = VY;
+                Z = VZ;
+            }
+        } else {
+            SQ = _mm256_add_pd(SQ, _mm256_fmadd_pd(Z, Z, _mm256_fmadd_pd(Y, Y, _mm256_mul_pd(X, X))));
+            S0 = _mm256_add_pd(S0, X);
+            S1 = _mm256_add_pd(S1, Y);
+            S2 = _mm256_add_pd(S2, Z);
+        }
+        _mm256_store_pd(buf + 12 * g, X);
+        _mm256_store_pd(buf + 12 * g + 4, Y);
+        _mm256_store_pd(buf + 12 * g + 8, Z);
+    }
+    S[0] = hsum4(S0);
+    S[1] = hsum4(S1);
+    S[2] = hsum4(S2);
+    return hsum4(SQ);
+}
+
+static void block_sums_avx2(kidx_t k, const double *x, const double *y, const double *w, const double *c,
+                            const double *d, double *out)
+{
+    double xb[3 * KERNEL_BLOCK + 12] __attribute__((aligned(32))), yb[3 * KERNEL_BLOCK + 12] __attribute__((aligned(32)));
+    const kidx_t full = k / 4, groups = (k + 3) / 4;
+    double r[3], u[3];
+    double pp = shift_soa(full, x, w, 1, c, xb, r);
+    double qq = shift_soa(full, y, w, 0, d, yb, u);
+    double W = (double)k;
+    if (w) {
+        __m256d WS = _mm256_setzero_pd();
+        for (kidx_t g = 0; g < full; g++) WS = _mm256_add_pd(WS, _mm256_loadu_pd(w + 4 * g));
+        W = hsum4(WS);
+    }
+    if (groups > full) {          /* the last 1-3 points, zero-padded to a group */
+        for (int j = 0; j < 12; j++) xb[12 * full + j] = yb[12 * full + j] = 0.0;
+        for (kidx_t i = 4 * full; i < k; i++) {
+            double wi = w ? w[i] : 1.0;
+            if (w) W += wi;
+            for (int a = 0; a < 3; a++) {
+                double p = x[3 * i + a] - c[a], q = y[3 * i + a] - d[a];
+                xb[12 * full + 4 * a + (i - 4 * full)] = wi * p;
+                yb[12 * full + 4 * a + (i - 4 * full)] = q;
+                r[a] += wi * p;
+                u[a] += wi * q;
+                pp += wi * p * p;
+                qq += wi * q * q;
+            }
+        }
+    }
+    /* pass 2: B, every accumulator in a register */
+    __m256d B00 = _mm256_setzero_pd(), B01 = B00, B02 = B00, B10 = B00, B11 = B00, B12 = B00, B20 = B00, B21 = B00,
+            B22 = B00;
+    for (kidx_t g = 0; g < groups; g++) {
+        const double *xg = xb + 12 * g, *yg = yb + 12 * g;
+        __m256d X0 = _mm256_load_pd(xg), X1 = _mm256_load_pd(xg + 4), X2 = _mm256_load_pd(xg + 8);
+        __m256d Y0 = _mm256_load_pd(yg), Y1 = _mm256_load_pd(yg + 4), Y2 = _mm256_load_pd(yg + 8);
+        B00 = _mm256_fmadd_pd(X0, Y0, B00); B01 = _mm256_fmadd_pd(X0, Y1, B01); B02 = _mm256_fmadd_pd(X0, Y2, B02);
+        B10 = _mm256_fmadd_pd(X1, Y0, B10); B11 = _mm256_fmadd_pd(X1, Y1, B11); B12 = _mm256_fmadd_pd(X1, Y2, B12);
+        B20 = _mm256_fmadd_pd(X2, Y0, B20); B21 = _mm256_fmadd_pd(X2, Y1, B21); B22 = _mm256_fmadd_pd(X2, Y2, B22);
+    }
+    out[0] = W;
+    for (int a = 0; a < 3; a++) {
+        out[1 + a] = r[a];
+        out[4 + a] = u[a];
+    }
+    out[7] = hsum4(B00); out[8] = hsum4(B01); out[9] = hsum4(B02);
+    out[10] = hsum4(B10); out[11] = hsum4(B11); out[12] = hsum4(B12);
+    out[13] = hsum4(B20); out[14] = hsum4(B21); out[15] = hsum4(B22);
+    out[16] = pp;
+    out[17] = qq;
+}
+#define block_sums block_sums_avx2
+#else
+#define block_sums block_sums_plain
+#endif
 
 /* Neumaier's compensated sum: the blocks' moments add up without a growing error. */
 static inline void kadd(double *s, double *c, double x)
