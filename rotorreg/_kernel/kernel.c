@@ -580,16 +580,31 @@ static int needs_rescale(const double *row)
 typedef struct {
     PyArrayObject *P, *Q, *W;
     int nb;
-    npy_intp begin, end;
+    npy_intp count, *next;     /* problems, and the first not yet taken (shared between the threads) */
     int centre, estimate;
     double *rows;
     int rescale, ok;
 } batch_job_t;
 
+/* Threads take the problems of a batch in chunks from a shared counter: a thread the machine delays holds
+ * up no fixed half. Each problem's result does not depend on the thread that computes it. */
+#define BATCH_CHUNK 256
+
+static int next_chunk(npy_intp *next, npy_intp count, npy_intp *begin, npy_intp *end)
+{
+    npy_intp b = __atomic_fetch_add(next, (npy_intp)BATCH_CHUNK, __ATOMIC_RELAXED);
+    if (b >= count) return 0;
+    *begin = b;
+    *end = b + BATCH_CHUNK < count ? b + BATCH_CHUNK : count;
+    return 1;
+}
+
 static void *batch_job(void *arg)
 {
     batch_job_t *j = (batch_job_t *)arg;
-    for (npy_intp i = j->begin; i < j->end; i++) {
+    npy_intp begin, end;
+    while (next_chunk(j->next, j->count, &begin, &end))
+    for (npy_intp i = begin; i < end; i++) {
         problem_t pr;
         double *row = j->rows + i * O_WIDTH;
         problem_at(j->P, j->Q, j->W, j->nb, i, &pr);
@@ -659,10 +674,11 @@ static PyObject *py_solve(PyObject *self, PyObject *args)
     int nb = nd - 2;
     npy_intp n = PyArray_DIM(P, nd - 2);
     batch_job_t jobs[MAX_THREADS];
+    npy_intp next = 0;
     int nt = count > 1 ? thread_count(count * n) : 1;
     if (nt > count) nt = (int)count;
     for (int t = 0; t < nt; t++) {
-        batch_job_t j = {P, Q, W, nb, count * t / nt, count * (t + 1) / nt, centre, estimate, rows, 0, 1};
+        batch_job_t j = {P, Q, W, nb, count, &next, centre, estimate, rows, 0, 1};
         jobs[t] = j;
     }
     if (count * n > 4096) {
@@ -761,7 +777,7 @@ static PyObject *py_register_single(PyObject *self, PyObject *args)
 typedef struct {
     PyArrayObject *P, *Q;
     int nb;
-    npy_intp begin, end;
+    npy_intp count, *next;
     double *q, *R, *gap;
     npy_int64 *its;
     int bad, degenerate;
@@ -770,7 +786,9 @@ typedef struct {
 static void *estimate_job(void *arg)
 {
     estimate_job_t *j = (estimate_job_t *)arg;
-    for (npy_intp i = j->begin; i < j->end; i++) {
+    npy_intp begin, end;
+    while (next_chunk(j->next, j->count, &begin, &end))
+    for (npy_intp i = begin; i < end; i++) {
         problem_t pr;
         moments_t m;
         estimate_t e;
@@ -834,10 +852,11 @@ static PyObject *py_estimate(PyObject *self, PyObject *args)
     }
     if (!qa || !Ra || (nb > 0 && (!ga || !ia))) goto fail;
     estimate_job_t jobs[MAX_THREADS];
+    npy_intp next = 0;
     int nt = count > 1 ? thread_count(count * n) : 1;
     if (nt > count) nt = (int)count;
     for (int t = 0; t < nt; t++) {
-        estimate_job_t j = {P, Q, nb, count * t / nt, count * (t + 1) / nt, PyArray_DATA(qa), PyArray_DATA(Ra),
+        estimate_job_t j = {P, Q, nb, count, &next, PyArray_DATA(qa), PyArray_DATA(Ra),
                             nb > 0 ? PyArray_DATA(ga) : &gap1, nb > 0 ? PyArray_DATA(ia) : &its1, 0, 0};
         jobs[t] = j;
     }

@@ -171,7 +171,13 @@ static void block_sums_avx2(kidx_t k, const double *x, const double *y, const do
         W = hsum4(WS);
     }
     if (groups > full) {          /* the last 1-3 points, zero-padded to a group */
-        for (int j = 0; j < 12; j++) xb[12 * full + j] = yb[12 * full + j] = 0.0;
+        const __m256d zero = _mm256_setzero_pd();   /* three stores each: gcc's memset (rep stos) costs more */
+        _mm256_store_pd(xb + 12 * full, zero);
+        _mm256_store_pd(xb + 12 * full + 4, zero);
+        _mm256_store_pd(xb + 12 * full + 8, zero);
+        _mm256_store_pd(yb + 12 * full, zero);
+        _mm256_store_pd(yb + 12 * full + 4, zero);
+        _mm256_store_pd(yb + 12 * full + 8, zero);
         for (kidx_t i = 4 * full; i < k; i++) {
             double wi = w ? w[i] : 1.0;
             if (w) W += wi;
