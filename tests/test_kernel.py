@@ -377,3 +377,69 @@ def test_estimate_fast_path_matches_the_general_path(use):
     assert CK.estimate(line, line, False) is None
     est = rotorreg.estimate_rotation(line, line, allow_degenerate=True)
     assert est.degeneracy < 1e-10 and np.allclose(line @ est.matrix.T, line)
+
+
+# --- the issue's exactly degenerate and weight-scale families, on both kernels ----------------------------------
+
+def _kabsch_residual(P, Q, R):
+    Pc, Qc = P - P.mean(0), Q - Q.mean(0)
+    U, _, Vt = np.linalg.svd(Pc.T @ Qc)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    best = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return [float(np.sum((Qc - Pc @ A.T) ** 2)) for A in (R, best)], float(np.sum(Pc * Pc) + np.sum(Qc * Qc))
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+def test_exactly_degenerate_data_is_a_degenerate_error(kernel, use):
+    """Guards the exactly degenerate family on both kernels: collinear sets (once ~2% raised EstimationError,
+    "non-finite data?"), all points identical and one or two non-zero weights raise DegenerateError, single
+    and batched; allow_degenerate=True returns a rotation at the SVD optimum."""
+    use(kernel)
+    rng = np.random.default_rng(13)
+    pairs = []
+    for k in range(300):
+        n = int(rng.integers(2, 8))
+        P = rng.normal(size=3) + rng.normal(size=n)[:, None] * rng.normal(size=3)
+        Q = P @ _rot(rng).T + rng.normal(size=3) + (1e-3 * rng.normal(size=(n, 3)) if k % 3 == 0 else 0.0)
+        pairs.append((P, Q))
+    for P, Q in pairs:
+        with pytest.raises(rotorreg.DegenerateError, match="collinear|point pair"):
+            rotorreg.register(P, Q)
+        res = rotorreg.register(P, Q, allow_degenerate=True)
+        (mine, ref), size = _kabsch_residual(P, Q, res.rotation)
+        assert mine == pytest.approx(ref, rel=1e-9, abs=1e-12 * size)
+    five = [(p, q) for p, q in pairs if len(p) == 5]
+    Pb, Qb = np.stack([p for p, _ in five]), np.stack([q for _, q in five])
+    with pytest.raises(rotorreg.DegenerateError, match="member 0"):
+        rotorreg.register(Pb, Qb)
+    assert (np.asarray(rotorreg.register(Pb, Qb, allow_degenerate=True).degeneracy) < 1e-10).all()
+    for P, Q in pairs[:50]:         # uncentred: the vectors themselves are parallel
+        line = P - P.mean(0)
+        with pytest.raises(rotorreg.DegenerateError, match="parallel"):
+            rotorreg.estimate_rotation(line, Q - Q.mean(0))
+        assert np.isfinite(rotorreg.estimate_rotation(line, Q - Q.mean(0), allow_degenerate=True).matrix).all()
+    same = np.tile([1.0, 2.0, 3.0], (6, 1))
+    with pytest.raises(rotorreg.DegenerateError, match="coincide"):
+        rotorreg.register(same, same + 5.0)
+    assert np.allclose(rotorreg.register(same, same + 5.0, allow_degenerate=True).apply(same), same + 5.0)
+    P = rng.normal(size=(6, 3))
+    for w, count in (([0, 0, 0, 1.0, 0, 0], "only 1 point pair"), ([0, 2.0, 0, 1.0, 0, 0], "only 2 point pairs")):
+        with pytest.raises(rotorreg.DegenerateError, match=count):
+            rotorreg.register(P, P @ _rot(rng).T + 1.0, np.array(w))
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+@pytest.mark.parametrize("w", [4.9e-324, 1e-300, 1e-8, 1e8, 1e300, 1e308])
+def test_uniform_weights_of_any_scale_change_nothing(w, kernel, use):
+    """Guards the weight-scale family on both kernels: uniform weights from the smallest subnormal to 1e308
+    give the unweighted result (single and batched); once tiny and huge ones failed in the estimator."""
+    use(kernel)
+    rng = np.random.default_rng(14)
+    P = rng.standard_normal((3, 20, 3)) * 5 + 100
+    Q = np.einsum("bij,bnj->bni", _rot(rng, 3), P) + 1e-3 * rng.standard_normal(P.shape)
+    plain = rotorreg.register(P, Q)
+    weighted = rotorreg.register(P, Q, np.full(20, w))
+    assert _angle(weighted.rotation, plain.rotation).max() <= 1e-15
+    assert np.abs(weighted.translation - plain.translation).max() <= 1e-12
+    one = rotorreg.register(P[1], Q[1], np.full(20, w))
+    assert _angle(one.rotation, plain.rotation[1]) <= 1e-15
