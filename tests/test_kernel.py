@@ -443,3 +443,29 @@ def test_uniform_weights_of_any_scale_change_nothing(w, kernel, use):
     assert np.abs(weighted.translation - plain.translation).max() <= 1e-12
     one = rotorreg.register(P[1], Q[1], np.full(20, w))
     assert _angle(one.rotation, plain.rotation[1]) <= 1e-15
+
+
+def test_interleaved_batch_estimates_are_the_scalar_bits():
+    """A batch is estimated four problems at a time (interleaved, branch-free Newton); every member gets the
+    scalar estimator's bits on its B, hard members included (redone by the scalar path: a collinear set,
+    target = −source, B = 0, a far point), whatever its place in the batch."""
+    rng = np.random.default_rng(15)
+    n_b = 1003
+    P = rng.standard_normal((n_b, 10, 3)) * 10 ** rng.uniform(-3, 3, (n_b, 1, 1))
+    Q = np.einsum("bij,bnj->bni", _rot(rng, n_b), P) + 1e-3 * rng.standard_normal(P.shape)
+    P[5] = np.outer(np.arange(10.0), [1, 2, 3])
+    Q[5] = P[5] + 1.0
+    Q[6] = -P[6]
+    P[7] = Q[7] = 0.0
+    P[8, 0] = [1e8, 0, 0]
+    for centre in (True, False):
+        rows = CK.solve(P, Q, None, centre, True)[0]
+        for i in range(n_b):
+            b, bound = tuple(rows[i, :9].tolist()), float(np.sqrt(rows[i, 9]) * np.sqrt(rows[i, 10]))
+            assert CK.rotor(b, bound) == (*rows[i, 18:22].tolist(), rows[i, 22], rows[i, 23], int(rows[i, 24]),
+                                          bool(rows[i, 25])), i
+    P, Q = np.delete(P, 7, axis=0), np.delete(Q, 7, axis=0)     # B = 0 sends estimate() to the general path
+    est = CK.estimate(P, Q, True)
+    for i in range(0, n_b - 1, 7):
+        one = CK.estimate(P[i], Q[i], True)
+        assert np.array_equal(one[0], est[0][i]) and one[2] == est[2][i] and one[3] == est[3][i]

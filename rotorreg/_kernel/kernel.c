@@ -482,6 +482,183 @@ static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
     out->ok = ok;
 }
 
+/* rotor_estimate on LANES problems at once, operation for operation as above in every lane (so the same bits):
+ * the scalar code is a chain of dependent divisions and square roots; four independent chains in one loop body
+ * keep the processor busy. Loops run while any lane is active and change only the active lanes. A lane that
+ * needs the rechecks (small gap, nearly multiple roots, no shift found, B = 0, NaN) is redone by the scalar
+ * rotor_estimate, which takes the same steps up to there. */
+#define LANES 4
+
+static void newton_down_lanes(int quartic, const double *b, const double *c, const double *d, double *x,
+                              const double *tol, const double *lo, double *dp_out, int *its_out)
+{
+    int act[LANES];
+    for (int l = 0; l < LANES; l++) {
+        act[l] = 1;
+        its_out[l] = 0;
+        dp_out[l] = 0.0;
+    }
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        int any = 0;
+        for (int l = 0; l < LANES; l++) {       /* every lane computes, the active ones keep it (no branches) */
+            double xl = x[l], p, dp;
+            if (quartic) {
+                p = (((xl + 0.0) * xl + b[l]) * xl + c[l]) * xl + d[l];
+                dp = ((4.0 * xl + 3.0 * 0.0) * xl + 2.0 * b[l]) * xl + c[l];
+            } else {     /* the deflated cubic: a = mu1 in b's slot order (a, b, c) = (b, c, d) */
+                p = ((xl + b[l]) * xl + c[l]) * xl + d[l];
+                dp = (3.0 * xl + 2.0 * b[l]) * xl + c[l];
+            }
+            dp_out[l] = act[l] ? dp : dp_out[l];
+            double step = p / dp;
+            int go = act[l] & (dp > 0) & (step > tol[l]);
+            double xn = xl - step;
+            xn = xn < lo[l] ? lo[l] : xn;
+            x[l] = go ? xn : xl;
+            its_out[l] += go;
+            act[l] = go;
+            any |= go;
+        }
+        if (!any) break;
+    }
+}
+
+static void rotor_estimate_lanes(const double *const b_in[LANES], const double *bound, estimate_t *out)
+{
+    double b[LANES][9], n[LANES][10], c2[LANES], c1[LANES], c0[LANES], fro[LANES], mu[LANES], tol[LANES],
+        lo[LANES], dp[LANES];
+    int e[LANES], its[LANES], redo[LANES];
+    for (int l = 0; l < LANES; l++) {
+        double m = 0.0;
+        int finite = 1;
+        for (int i = 0; i < 9; i++) {
+            double a = fabs(b_in[l][i]);
+            if (a > m) m = a;
+            finite &= isfinite(b_in[l][i]) != 0;
+        }
+        redo[l] = !finite || m == 0;
+        frexp(redo[l] ? 1.0 : m, &e[l]);
+        double scale = ldexp(1.0, -e[l]);
+        for (int i = 0; i < 9; i++) b[l][i] = b_in[l][i] * scale;
+        if (redo[l])
+            for (int i = 0; i < 9; i++) b[l][i] = i % 4 == 0 ? 0.5 : 0.0;     /* a harmless stand-in */
+        const double *bl = b[l];
+        horn_matrix(bl, n[l]);
+        double fro2 = (bl[0] * bl[0] + bl[1] * bl[1] + bl[2] * bl[2] + bl[3] * bl[3] + bl[4] * bl[4] + bl[5] * bl[5]
+                       + bl[6] * bl[6] + bl[7] * bl[7] + bl[8] * bl[8]);
+        double det_b = (bl[0] * (bl[4] * bl[8] - bl[5] * bl[7]) - bl[1] * (bl[3] * bl[8] - bl[5] * bl[6])
+                        + bl[2] * (bl[3] * bl[7] - bl[4] * bl[6]));
+        c2[l] = -2.0 * fro2;
+        c1[l] = -8.0 * det_b;
+        c0[l] = det4_sym(n[l]);
+        fro[l] = sqrt(fro2);
+        mu[l] = SQRT3 * fro[l];
+        if (bound[l] >= 0) {
+            double hs = ldexp(bound[l], -e[l]);
+            if (hs < mu[l]) mu[l] = hs;
+        }
+        tol[l] = 4.0 * EPS * fro[l];
+        lo[l] = INV_SQRT3 * fro[l];
+    }
+    newton_down_lanes(1, c2, c1, c0, mu, tol, lo, dp, its);
+    /* top_eigenvector in every lane */
+    double g[LANES][10], m[LANES], delta[LANES], shift[LANES], v[LANES][4];
+    int ok[LANES], act[LANES], done[LANES];
+    for (int l = 0; l < LANES; l++) {
+        delta[l] = SHIFT0 * fro[l];
+        shift[l] = delta[l];
+        act[l] = 1;
+        ok[l] = 0;
+    }
+    for (int t = 0; t < SHIFT_TRIES; t++) {
+        int any = 0;
+        for (int l = 0; l < LANES; l++) {
+            if (!act[l]) continue;
+            ok[l] = cholesky_inverse(n[l], mu[l], shift[l], g[l]);
+            if (ok[l]) {
+                act[l] = 0;
+                continue;
+            }
+            shift[l] = shift[l] * SHIFT_GROWTH;
+            any = 1;
+        }
+        if (!any) break;
+    }
+    for (int l = 0; l < LANES; l++) {
+        m[l] = mu[l] + shift[l];
+        done[l] = !ok[l];
+        act[l] = 1;
+    }
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        int any = 0;
+        for (int l = 0; l < LANES; l++) {
+            if (!act[l]) continue;
+            double tr = g[l][0] + g[l][4] + g[l][7] + g[l][9];
+            double step = tr != 0 ? 1.0 / tr : 0.0;
+            if (!((step > 2.0 * delta[l]) && !done[l])) {
+                act[l] = 0;
+                continue;
+            }
+            double m_new = m[l] - step, g_new[10];
+            if (!cholesky_inverse(n[l], m_new, 0.0, g_new)) {
+                done[l] = 1;
+                any = 1;
+                continue;
+            }
+            m[l] = m_new;
+            memcpy(g[l], g_new, sizeof g_new);
+            any = 1;
+        }
+        if (!any) break;
+    }
+    static const int col[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
+    double mu1[LANES], a1[LANES], cq[LANES], dq[LANES], nu[LANES], tolc[LANES], loc[LANES], dq2[LANES];
+    int itc[LANES];
+    for (int l = 0; l < LANES; l++) {
+        const double *gl = g[l];
+        double dg[4] = {gl[0], gl[4], gl[7], gl[9]};
+        int k = 0;
+        for (int i = 1; i < 4; i++)
+            if (dg[i] > dg[k]) k = i;
+        double a = gl[col[k][0]], bb = gl[col[k][1]], c = gl[col[k][2]], d = gl[col[k][3]];
+        double w = gl[0] * a + gl[1] * bb + gl[2] * c + gl[3] * d;
+        double x = gl[1] * a + gl[4] * bb + gl[5] * c + gl[6] * d;
+        double y = gl[2] * a + gl[5] * bb + gl[7] * c + gl[8] * d;
+        double z = gl[3] * a + gl[6] * bb + gl[8] * c + gl[9] * d;
+        double norm = sqrt(w * w + x * x + y * y + z * z);
+        double sign = w < 0 ? -1.0 : 1.0;
+        double sc = sign / norm;
+        v[l][0] = w * sc; v[l][1] = x * sc; v[l][2] = y * sc; v[l][3] = z * sc;
+        mu1[l] = rayleigh(n[l], v[l]);
+        a1[l] = c2[l] + mu1[l] * mu1[l];
+        double spread = (2.0 / 3.0) * (-2.0 * c2[l] - mu1[l] * mu1[l] - mu1[l] * mu1[l] / 3.0);
+        double start = -mu1[l] / 3.0 + sqrt(spread < 0.0 ? 0.0 : spread);
+        if (!(start < mu1[l])) start = mu1[l];
+        nu[l] = start;
+        cq[l] = a1[l];
+        dq[l] = c1[l] + mu1[l] * a1[l];
+        tolc[l] = tol[l];
+        loc[l] = -mu1[l] / 3.0;
+    }
+    newton_down_lanes(0, mu1, cq, dq, nu, tolc, loc, dq2, itc);
+    for (int l = 0; l < LANES; l++) {
+        double mu2 = (-mu1[l] / 3.0 > nu[l]) ? -mu1[l] / 3.0 : nu[l];
+        double dp1 = (4.0 * mu1[l] * mu1[l] + 2.0 * c2[l]) * mu1[l] + c1[l];
+        double mu1_2 = mu1[l] * mu1[l];
+        double gap = mu1[l] > 0 ? (mu1[l] - mu2) / mu1[l] : 0.0;
+        if (redo[l] || gap < GAP_RECHECK || dp1 < GAP_RECHECK * GAP_RECHECK * mu1_2 * mu1[l]
+            || dq2[l] < GAP_RECHECK * mu1_2 || !ok[l]) {
+            rotor_estimate(b_in[l], bound[l], &out[l]);
+            continue;
+        }
+        memcpy(out[l].q, v[l], sizeof v[l]);
+        out[l].mu1 = ldexp(mu1[l], e[l]);
+        out[l].gap = gap;
+        out[l].iterations = its[l];
+        out[l].ok = ok[l];
+    }
+}
+
 static void rotation_entries(const double *q, double *R)
 {
     /* transform.rotation_entries: the rotation matrix of a unit quaternion (w, x, y, z) */
@@ -599,18 +776,46 @@ static int next_chunk(npy_intp *next, npy_intp count, npy_intp *begin, npy_intp 
     return 1;
 }
 
+static void write_estimate(const estimate_t *e, double *row)
+{
+    memcpy(row + O_Q, e->q, sizeof e->q);
+    row[O_MU1] = e->mu1;
+    row[O_GAP] = e->gap;
+    row[O_ITS] = e->iterations;
+    row[O_OK] = e->ok;
+    rotation_entries(e->q, row + O_R);
+}
+
 static void *batch_job(void *arg)
 {
     batch_job_t *j = (batch_job_t *)arg;
     npy_intp begin, end;
-    while (next_chunk(j->next, j->count, &begin, &end))
-    for (npy_intp i = begin; i < end; i++) {
-        problem_t pr;
-        double *row = j->rows + i * O_WIDTH;
-        problem_at(j->P, j->Q, j->W, j->nb, i, &pr);
-        solve_one(&pr, j->centre, j->estimate, row);
-        j->rescale |= needs_rescale(row);
-        if (j->estimate) j->ok &= row[O_OK] != 0;
+    while (next_chunk(j->next, j->count, &begin, &end)) {
+        for (npy_intp i = begin; i < end; i += LANES) {        /* moments, then LANES estimates at a time */
+            int nl = end - i < LANES ? (int)(end - i) : LANES;
+            const double *b[LANES];
+            double bound[LANES];
+            estimate_t e[LANES];
+            for (int l = 0; l < nl; l++) {
+                problem_t pr;
+                double *row = j->rows + (i + l) * O_WIDTH;
+                problem_at(j->P, j->Q, j->W, j->nb, i + l, &pr);
+                solve_one(&pr, j->centre, 0, row);
+                j->rescale |= needs_rescale(row);
+                b[l] = row + O_B;
+                bound[l] = sqrt(row[O_SPP]) * sqrt(row[O_SQQ]);
+            }
+            if (!j->estimate) continue;
+            if (nl < LANES) {
+                for (int l = 0; l < nl; l++) rotor_estimate(b[l], bound[l], &e[l]);
+            } else {
+                rotor_estimate_lanes(b, bound, e);
+            }
+            for (int l = 0; l < nl; l++) {
+                write_estimate(&e[l], j->rows + (i + l) * O_WIDTH);
+                j->ok &= e[l].ok != 0;
+            }
+        }
     }
     return NULL;
 }
@@ -787,28 +992,40 @@ static void *estimate_job(void *arg)
 {
     estimate_job_t *j = (estimate_job_t *)arg;
     npy_intp begin, end;
-    while (next_chunk(j->next, j->count, &begin, &end))
-    for (npy_intp i = begin; i < end; i++) {
-        problem_t pr;
-        moments_t m;
-        estimate_t e;
-        problem_at(j->P, j->Q, NULL, j->nb, i, &pr);
-        problem_moments(&pr, 0, &m);
-        double chk[O_WIDTH];
-        memcpy(chk + O_B, m.b, sizeof m.b);
-        chk[O_SPP] = m.spp;
-        chk[O_SQQ] = m.sqq;
-        if (needs_rescale(chk)) {
-            j->bad = 1;
-            continue;
+    while (next_chunk(j->next, j->count, &begin, &end)) {
+        for (npy_intp i = begin; i < end; i += LANES) {        /* LANES problems at a time */
+            int nl = end - i < LANES ? (int)(end - i) : LANES;
+            moments_t m[LANES];
+            estimate_t e[LANES];
+            const double *b[LANES];
+            double bound[LANES];
+            for (int l = 0; l < nl; l++) {
+                problem_t pr;
+                problem_at(j->P, j->Q, NULL, j->nb, i + l, &pr);
+                problem_moments(&pr, 0, &m[l]);
+                double chk[O_WIDTH];
+                memcpy(chk + O_B, m[l].b, sizeof m[l].b);
+                chk[O_SPP] = m[l].spp;
+                chk[O_SQQ] = m[l].sqq;
+                j->bad |= needs_rescale(chk);
+                b[l] = m[l].b;
+                bound[l] = sqrt(m[l].spp) * sqrt(m[l].sqq);     /* Cauchy-Schwarz (estimators._rotor) */
+            }
+            if (nl < LANES) {
+                for (int l = 0; l < nl; l++) rotor_estimate(b[l], bound[l], &e[l]);
+            } else {
+                rotor_estimate_lanes(b, bound, e);
+            }
+            for (int l = 0; l < nl; l++) {
+                npy_intp k = i + l;
+                j->bad |= !e[l].ok;
+                j->degenerate |= !(e[l].gap >= DEGENERATE_BELOW);
+                memcpy(j->q + 4 * k, e[l].q, sizeof e[l].q);
+                rotation_entries(e[l].q, j->R + 9 * k);
+                j->gap[k] = e[l].gap;
+                j->its[k] = e[l].iterations;
+            }
         }
-        rotor_estimate(m.b, sqrt(m.spp) * sqrt(m.sqq), &e);
-        j->bad |= !e.ok;
-        j->degenerate |= !(e.gap >= DEGENERATE_BELOW);
-        memcpy(j->q + 4 * i, e.q, sizeof e.q);
-        rotation_entries(e.q, j->R + 9 * i);
-        j->gap[i] = e.gap;
-        j->its[i] = e.iterations;
     }
     return NULL;
 }
