@@ -20,13 +20,15 @@ import numpy as np
 import rotorreg
 
 
-def _best(fn, target_seconds=0.4, repeat=5, max_number=100_000):
-    """Best time per call in seconds: calibrate the loop count, then take the minimum of ``repeat`` runs."""
+def _best(fn, target_seconds=0.4, repeat=5, max_number=100_000, timer=time.perf_counter):
+    """Best time per call in seconds: calibrate the loop count, then take the minimum of ``repeat`` runs.
+    ``timer=time.process_time`` gives CPU time (all threads of the process), which other jobs on a shared
+    machine disturb much less than wall time."""
     t0 = time.perf_counter()
     fn()
     one = max(time.perf_counter() - t0, 1e-7)
     number = int(min(max_number, max(1, target_seconds / repeat / one)))
-    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number
+    return min(timeit.repeat(fn, number=number, repeat=repeat, timer=timer)) / number
 
 
 def _fmt_time(s):
@@ -109,7 +111,7 @@ def bench_register(echo, quick=False):
     echo("register(source, target) on random data, noise 1e-3 (best of 5; ratio = rotorreg compiled / peer)")
     header = (f"{'N':>9} {'compiled':>11} {'numpy':>11} {'open3d':>11} {'scipy':>11} {'np-kabsch':>11} "
               f"{'floor':>11} {'C++ paper':>11} {'/open3d':>8} {'/floor':>8} {'/scipy':>8} {'/kabsch':>8} "
-              f"{'numpy/o3d':>9}")
+              f"{'numpy/o3d':>9} {'cpu':>11} {'floor cpu':>11} {'cpu/floor':>9}")
     echo(header)
     rows = []
     for n in sizes:
@@ -133,13 +135,17 @@ def bench_register(echo, quick=False):
         t_kabsch = _best(lambda: _kabsch(P, Q))
         Pf, Qf = P.ravel(), Q.ravel()
         t_floor = _best(lambda: np.dot(Pf, Qf))
+        c_ours = _with_kernel(kernels[0], lambda: _best(lambda: rotorreg.register(P, Q), timer=time.process_time))
+        c_floor = _best(lambda: np.dot(Pf, Qf), timer=time.process_time)
         cpp = AUTHORS_CPP_US.get(n)
         rows.append((n, t_ours, t_np, t_o3d, t_scipy, t_kabsch, t_floor))
         echo(f"{n:>9} {_fmt_time(t_ours):>11} {_fmt_time(t_np):>11} {_fmt_time(t_o3d):>11} {_fmt_time(t_scipy):>11} "
              f"{_fmt_time(t_kabsch):>11} {_fmt_time(t_floor):>11} {_fmt_time(None if cpp is None else cpp * 1e-6):>11} "
              f"{_ratio(t_ours, t_o3d):>8} {_ratio(t_ours, t_floor):>8} {_ratio(t_ours, t_scipy):>8} "
-             f"{_ratio(t_ours, t_kabsch):>8} {_ratio(t_np, t_o3d):>9}")
+             f"{_ratio(t_ours, t_kabsch):>8} {_ratio(t_np, t_o3d):>9} {_fmt_time(c_ours):>11} {_fmt_time(c_floor):>11} "
+             f"{_ratio(c_ours, c_floor):>9}")
     echo("  targets: /open3d <= 0.3 at N = 10, 1000; /floor <= 2 and /open3d <= 0.1 at N = 1e5, 1e6")
+    echo("  (cpu: CPU time of the process, all its threads: compiled register and the floor)")
     echo("  (floor: one numpy.dot(P.ravel(), Q.ravel()), a single pass over both arrays; C++ paper: the authors'")
     echo("   LARotorEstimator on this machine, estimate only, docs/method.md)")
     echo("")
@@ -181,6 +187,16 @@ def bench_batch(echo, quick=False):
                                               target_seconds=1.0) / B) for k in kernels}
     t_ours = times[kernels[0]]
     t_svd = _best(batched_kabsch, repeat=3, target_seconds=1.0) / B
+    cpu = None
+    if kernels[0] == "compiled":        # one thread, CPU time: the whole call, and the moments alone
+        from rotorreg import _ckernel
+
+        before = _ckernel.threads(1 << 60)
+        try:
+            calls = (lambda: rotorreg.estimate_rotation(P, Q), lambda: _ckernel.solve(P, Q, None, False, False))
+            cpu = [_best(fn, repeat=5, target_seconds=1.0, timer=time.process_time) / B for fn in calls]
+        finally:
+            _ckernel.threads(before)
     t_o3d = None
     if o3d is not None:
         est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
@@ -197,6 +213,9 @@ def bench_batch(echo, quick=False):
     for k in kernels:
         echo(f"  rotorreg {k:<8}       {_fmt_time(times[k]):>11}   ratio /kabsch = {_ratio(times[k], t_svd)}")
     echo(f"  numpy batched Kabsch   {_fmt_time(t_svd):>11}")
+    if cpu is not None:
+        echo(f"  compiled, one thread, CPU time: {_fmt_time(cpu[0])} per problem, of which moments "
+             f"{_fmt_time(cpu[1])} and estimate {_fmt_time(cpu[0] - cpu[1])}")
     echo(f"  authors' C++ (one)     {_fmt_time(AUTHORS_CPP_US[10] * 1e-6):>11}   ratio rotorreg/C++ = "
          f"{_ratio(t_ours, AUTHORS_CPP_US[10] * 1e-6)}")
     echo("  targets: <= 0.15 us per problem and /kabsch <= 0.1")
