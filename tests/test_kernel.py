@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -202,20 +203,46 @@ def test_float32_and_strided_inputs_need_no_copy():
 def test_baseline_and_vector_builds_of_the_moments_agree():
     """moments.c is built for the baseline and (x86) for AVX2+FMA: both give the same moments to rounding."""
     rng = np.random.default_rng(10)
-    P = rng.standard_normal((5, 3000, 3)) + [100.0, 0, -7]
-    Q = P[..., [1, 2, 0]] * 2.0 + 1e-3 * rng.standard_normal(P.shape)
-    W = rng.uniform(size=(5, 3000))
-    best = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
-    try:
-        CK.use_moments("baseline")
-        base = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)]
-    finally:
-        CK.use_moments("best")
-    for a, b in zip(best, base):
-        scale = np.abs(a[..., :11]).max()
-        assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * scale
-        assert _angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)).max() <= 1e-14
+    for n in (3000, 3001, 1027, 10, 7, 5, 3):       # whole groups of four points and 1-3 left over
+        P = rng.standard_normal((5, n, 3)) + [100.0, 0, -7]
+        Q = P[..., [1, 2, 0]] * 2.0 + 1e-3 * rng.standard_normal(P.shape)
+        W = rng.uniform(size=(5, n))
+        best = [CK.solve(P, Q, w, c, True)[0] for w in (None, W) for c in (True, False)]
+        try:
+            CK.use_moments("baseline")
+            base = [CK.solve(P, Q, w, c, True)[0] for w in (None, W) for c in (True, False)]
+        finally:
+            CK.use_moments("best")
+        for a, b in zip(best, base):
+            scale = np.abs(a[..., :11]).max()
+            assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * scale
+            assert np.abs(a[..., 11:18] - b[..., 11:18]).max() <= 64 * EPS * np.abs(a[..., 11:18]).max()
+            # uncentred at offset 100 the problems are ill-conditioned: the error bound is ~ε/g_H
+            bound = np.maximum(1e-14, 64 * EPS / a[..., 23])
+            assert (_angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)) <= bound).all()
     assert CK.MOMENTS in ("avx2", "baseline")
+
+
+def test_threaded_pass_equals_the_single_thread_pass():
+    """A problem or batch shared between threads (Chan merge of the ranges) gives the single-thread moments
+    to rounding, on a large offset and with weights."""
+    rng = np.random.default_rng(12)
+    P = rng.standard_normal((20_001, 3)) * [1, 2, 3] + 1e6
+    Q = P @ _rot(rng).T + 5 + 1e-3 * rng.standard_normal(P.shape)
+    W = rng.uniform(size=len(P))
+    Pb, Qb = P[:20_000].reshape(2000, 10, 3), Q[:20_000].reshape(2000, 10, 3)
+    one = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)] + [CK.solve(Pb, Qb, None, True, True)[0]]
+    before = CK.threads(1000)
+    try:
+        many = [CK.solve(P, Q, w, True, True)[0] for w in (None, W)] + [CK.solve(Pb, Qb, None, True, True)[0]]
+        fast = CK.estimate(Pb, Qb, True)
+    finally:
+        CK.threads(before)
+    for a, b in zip(one, many):
+        assert np.abs(a[..., :11] - b[..., :11]).max() <= 64 * EPS * np.abs(a[..., :11]).max()
+        assert np.abs(a[..., 11:17] - b[..., 11:17]).max() <= 4 * EPS * 1e6
+        assert _angle(a[..., 26:35].reshape(-1, 3, 3), b[..., 26:35].reshape(-1, 3, 3)).max() <= 1e-14
+    assert np.array_equal(fast[1], CK.estimate(Pb, Qb, True)[1])     # per problem: the same bits
 
 
 def test_large_offset_all_paths_agree(use):
@@ -309,3 +336,136 @@ def test_fast_path_matches_the_general_path(use):
         rotorreg.register(np.zeros((5, 3)) + [0, 0, 1] * np.arange(5)[:, None], np.ones((5, 3)))
     with pytest.raises(rotorreg.InputError, match="NaN"):
         rotorreg.register(np.full((4, 3), np.nan), np.ones((4, 3)))
+
+
+def test_estimate_fast_path_matches_the_general_path(use):
+    """estimate_rotation()'s one-call path (rotor, no weights; single or batched, float64 or float32, any
+    strides) gives what the general compiled path gives; where it cannot answer (degenerate, NaN, N = 0,
+    other inputs) the general path runs and raises the same errors as the numpy reference."""
+    use("compiled")
+    rng = np.random.default_rng(11)
+    P = rng.standard_normal((5, 12, 3))
+    Q = np.einsum("bij,bnj->bni", _rot(rng, 5), P) + 1e-3 * rng.standard_normal((5, 12, 3))
+    big = rng.standard_normal((5, 24, 7))
+    cases = [(P[0], Q[0]), (P, Q), (P.astype(np.float32), Q.astype(np.float32)), (big[:, ::2, 1:4], big[:, 1::2, 4:]),
+             (P[None, :2], Q[None, :2])]
+    for a, b in cases:
+        got = CK.estimate(a, b, False)
+        assert got is not None
+        fast = rotorreg.estimate_rotation(a, b)
+        slow = rotorreg.estimate_rotation(a, b, np.ones(a.shape[-2]))     # weights take the general path
+        assert fast.quaternion.shape == slow.quaternion.shape and fast.matrix.shape == slow.matrix.shape
+        assert np.array_equal(fast.quaternion, got[0]) and np.array_equal(fast.matrix, got[1])
+        assert _angle(fast.matrix, slow.matrix).max() <= 1e-15
+        assert np.allclose(fast.degeneracy, slow.degeneracy, rtol=1e-12, atol=0)
+        assert type(fast.degeneracy) is type(slow.degeneracy) and type(fast.iterations) is type(slow.iterations)
+        assert np.array_equal(fast.iterations, slow.iterations)
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    bad = [(line, line), (np.stack([P[0], line[[0, 1, 2, 3, 4] * 2 + [0, 1]]]), np.stack([Q[0], Q[0]])),
+           (np.full((4, 3), np.nan), np.ones((4, 3))), (np.zeros((0, 3)), np.zeros((0, 3))),
+           (np.ones((4, 3)), np.ones((5, 3))), (np.ones((4, 2)), np.ones((4, 2)))]
+    for a, b in bad:
+        messages = []
+        for k in ("compiled", "numpy"):
+            use(k)
+            with pytest.raises(rotorreg.RotorregError) as info:
+                rotorreg.estimate_rotation(a, b)
+            # g_H of a degenerate problem is rounding noise, different in the two kernels' sums
+            messages.append((type(info.value), re.sub(r"g_H = \S+", "g_H = ...", str(info.value))))
+        assert messages[0] == messages[1]
+    use("compiled")
+    assert CK.estimate(line, line, False) is None
+    est = rotorreg.estimate_rotation(line, line, allow_degenerate=True)
+    assert est.degeneracy < 1e-10 and np.allclose(line @ est.matrix.T, line)
+
+
+# --- the issue's exactly degenerate and weight-scale families, on both kernels ----------------------------------
+
+def _kabsch_residual(P, Q, R):
+    Pc, Qc = P - P.mean(0), Q - Q.mean(0)
+    U, _, Vt = np.linalg.svd(Pc.T @ Qc)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    best = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return [float(np.sum((Qc - Pc @ A.T) ** 2)) for A in (R, best)], float(np.sum(Pc * Pc) + np.sum(Qc * Qc))
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+def test_exactly_degenerate_data_is_a_degenerate_error(kernel, use):
+    """Guards the exactly degenerate family on both kernels: collinear sets (once ~2% raised EstimationError,
+    "non-finite data?"), all points identical and one or two non-zero weights raise DegenerateError, single
+    and batched; allow_degenerate=True returns a rotation at the SVD optimum."""
+    use(kernel)
+    rng = np.random.default_rng(13)
+    pairs = []
+    for k in range(300):
+        n = int(rng.integers(2, 8))
+        P = rng.normal(size=3) + rng.normal(size=n)[:, None] * rng.normal(size=3)
+        Q = P @ _rot(rng).T + rng.normal(size=3) + (1e-3 * rng.normal(size=(n, 3)) if k % 3 == 0 else 0.0)
+        pairs.append((P, Q))
+    for P, Q in pairs:
+        with pytest.raises(rotorreg.DegenerateError, match="collinear|point pair"):
+            rotorreg.register(P, Q)
+        res = rotorreg.register(P, Q, allow_degenerate=True)
+        (mine, ref), size = _kabsch_residual(P, Q, res.rotation)
+        assert mine == pytest.approx(ref, rel=1e-9, abs=1e-12 * size)
+    five = [(p, q) for p, q in pairs if len(p) == 5]
+    Pb, Qb = np.stack([p for p, _ in five]), np.stack([q for _, q in five])
+    with pytest.raises(rotorreg.DegenerateError, match="member 0"):
+        rotorreg.register(Pb, Qb)
+    assert (np.asarray(rotorreg.register(Pb, Qb, allow_degenerate=True).degeneracy) < 1e-10).all()
+    for P, Q in pairs[:50]:         # uncentred: the vectors themselves are parallel
+        line = P - P.mean(0)
+        with pytest.raises(rotorreg.DegenerateError, match="parallel"):
+            rotorreg.estimate_rotation(line, Q - Q.mean(0))
+        assert np.isfinite(rotorreg.estimate_rotation(line, Q - Q.mean(0), allow_degenerate=True).matrix).all()
+    same = np.tile([1.0, 2.0, 3.0], (6, 1))
+    with pytest.raises(rotorreg.DegenerateError, match="coincide"):
+        rotorreg.register(same, same + 5.0)
+    assert np.allclose(rotorreg.register(same, same + 5.0, allow_degenerate=True).apply(same), same + 5.0)
+    P = rng.normal(size=(6, 3))
+    for w, count in (([0, 0, 0, 1.0, 0, 0], "only 1 point pair"), ([0, 2.0, 0, 1.0, 0, 0], "only 2 point pairs")):
+        with pytest.raises(rotorreg.DegenerateError, match=count):
+            rotorreg.register(P, P @ _rot(rng).T + 1.0, np.array(w))
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
+@pytest.mark.parametrize("w", [4.9e-324, 1e-300, 1e-8, 1e8, 1e300, 1e308])
+def test_uniform_weights_of_any_scale_change_nothing(w, kernel, use):
+    """Guards the weight-scale family on both kernels: uniform weights from the smallest subnormal to 1e308
+    give the unweighted result (single and batched); once tiny and huge ones failed in the estimator."""
+    use(kernel)
+    rng = np.random.default_rng(14)
+    P = rng.standard_normal((3, 20, 3)) * 5 + 100
+    Q = np.einsum("bij,bnj->bni", _rot(rng, 3), P) + 1e-3 * rng.standard_normal(P.shape)
+    plain = rotorreg.register(P, Q)
+    weighted = rotorreg.register(P, Q, np.full(20, w))
+    assert _angle(weighted.rotation, plain.rotation).max() <= 1e-15
+    assert np.abs(weighted.translation - plain.translation).max() <= 1e-12
+    one = rotorreg.register(P[1], Q[1], np.full(20, w))
+    assert _angle(one.rotation, plain.rotation[1]) <= 1e-15
+
+
+def test_interleaved_batch_estimates_are_the_scalar_bits():
+    """A batch is estimated four problems at a time (interleaved, branch-free Newton); every member gets the
+    scalar estimator's bits on its B, hard members included (redone by the scalar path: a collinear set,
+    target = −source, B = 0, a far point), whatever its place in the batch."""
+    rng = np.random.default_rng(15)
+    n_b = 1003
+    P = rng.standard_normal((n_b, 10, 3)) * 10 ** rng.uniform(-3, 3, (n_b, 1, 1))
+    Q = np.einsum("bij,bnj->bni", _rot(rng, n_b), P) + 1e-3 * rng.standard_normal(P.shape)
+    P[5] = np.outer(np.arange(10.0), [1, 2, 3])
+    Q[5] = P[5] + 1.0
+    Q[6] = -P[6]
+    P[7] = Q[7] = 0.0
+    P[8, 0] = [1e8, 0, 0]
+    for centre in (True, False):
+        rows = CK.solve(P, Q, None, centre, True)[0]
+        for i in range(n_b):
+            b, bound = tuple(rows[i, :9].tolist()), float(np.sqrt(rows[i, 9]) * np.sqrt(rows[i, 10]))
+            assert CK.rotor(b, bound) == (*rows[i, 18:22].tolist(), rows[i, 22], rows[i, 23], int(rows[i, 24]),
+                                          bool(rows[i, 25])), i
+    P, Q = np.delete(P, 7, axis=0), np.delete(Q, 7, axis=0)     # B = 0 sends estimate() to the general path
+    est = CK.estimate(P, Q, True)
+    for i in range(0, n_b - 1, 7):
+        one = CK.estimate(P[i], Q[i], True)
+        assert np.array_equal(one[0], est[0][i]) and one[2] == est[2][i] and one[3] == est[3][i]

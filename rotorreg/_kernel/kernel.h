@@ -34,7 +34,9 @@ extern const char distances_doc[];
 PyObject *py_distances(PyObject *self, PyObject *args);
 #endif
 
+#ifndef KERNEL_BLOCK
 #define KERNEL_BLOCK 256
+#endif
 #define MAX_THREADS 8
 
 #endif
