@@ -145,8 +145,8 @@ def estimation_options(fn):
 @click.option("--inliers-out", type=click.Path(dir_okay=False),
               help="With --robust: write 'source_index target_index inlier' per pair.")
 @click.option("--stream/--no-stream", default=None,
-              help="Read the files in chunks, never holding either in memory (LAS/LAZ, NPY; not with --robust) "
-                   "[default: automatic from 5,000,000 points].")
+              help="Read the files in chunks, never holding either in memory (LAS/LAZ, E57, NPY, binary PLY, text "
+                   "points; not with --robust) [default: automatic from 5,000,000 points in a file's header].")
 @click.option("--scan", callback=_scan_option, metavar="N|S:T",
               help="E57: the scan to read (0-based), N for both files or S:T for source and target "
                    "(either side may be empty) [default: the only one].")
