@@ -335,3 +335,20 @@ def test_an_existing_results_file_is_not_replaced_without_force(pair, tmp_path):
     proc = run("batch", tmp_path / "m.csv", "-o", results, "--force")
     assert proc.returncode == 0, proc.stderr
     assert [json.loads(line)["id"] for line in results.read_text().splitlines()] == ["p"]
+
+
+def test_a_fifo_or_device_as_manifest_is_refused_at_once(tmp_path):
+    """Guards `batch /dev/zero` (grew to 3.7 GiB) and a FIFO as manifest (hung forever): refused, not read.
+    The FIFO has no writer, so a read of it would block; the device is the test's own zero device."""
+    fifo = tmp_path / "m.csv"
+    os.mkfifo(fifo)
+    inputs = [fifo]
+    if os.geteuid() == 0:
+        zero = tmp_path / "zero.csv"
+        os.mknod(zero, stat.S_IFCHR | 0o666, os.makedev(1, 5))
+        inputs.append(zero)
+    for manifest in inputs:
+        proc = run("batch", manifest, "-o", tmp_path / "r.jsonl", timeout=60)
+        assert proc.returncode == 1, proc.stderr
+        assert f"{manifest}: is not a regular file" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "r.jsonl").exists()
