@@ -44,7 +44,8 @@ _START_SECONDS = 300
 #: reader may make from them are a few MB). A higher peak is a failure: a header that makes a reader allocate
 #: for data the file does not hold.
 _MEMORY_GROWTH_MIB = 512
-#: Inputs one worker reads before a fresh one takes over (libE57 leaks about 0.3 MB per corrupt file it refuses).
+#: Inputs one worker reads before a fresh one takes over (reading mutated E57 files grew a process by about
+#: 0.3 MB a file, 1500 files measured; the source is not isolated).
 _WORKER_INPUTS = 2000
 _REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
