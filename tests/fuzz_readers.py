@@ -40,9 +40,9 @@ import numpy as np
 _PER_INPUT_SECONDS = 10
 #: Seconds a new worker may take to import the readers' libraries (a loaded machine is slow to start one).
 _START_SECONDS = 300
-#: Peak memory reading a single input may add to the worker's resident memory (the seeds are a few KiB to 2 MB; the largest arrays a
-#: reader may make from them are a few MB). A higher peak is a failure: a header that makes a reader allocate
-#: for data the file does not hold.
+#: Peak memory reading a single input may add to the worker's resident memory (the seeds are a few KiB to
+#: 2 MB; the largest arrays a reader may make from them are a few MB). A higher peak is a failure: a header
+#: that makes a reader allocate for data the file does not hold.
 _MEMORY_GROWTH_MIB = 512
 #: Inputs one worker reads before a fresh one takes over (reading mutated E57 files grew a process by about
 #: 0.3 MB a file, 1500 files measured; the source is not isolated).
