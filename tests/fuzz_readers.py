@@ -443,7 +443,8 @@ def fuzz(seconds: float, seed: int, folder: Path, only: tuple = ()) -> list[str]
     finally:
         worker.stop()
     print(f"fuzz: {count} inputs over {len(names)} seed files in {seconds:.0f} s, {len(failures)} failures")
-    print("per suffix (inputs/read without error): " + ", ".join(f"{k} {n}/{r}" for k, (n, r) in sorted(counts.items())))
+    tallies = ", ".join(f"{k} {n}/{r}" for k, (n, r) in sorted(counts.items()))
+    print(f"per suffix (inputs/read without error): {tallies}")
     return failures
 
 
