@@ -208,8 +208,8 @@ def _check_glb_document(p: Path, size: int) -> None:
             binary = blen if bkind == b"BIN\0" else None
     try:
         doc = json.loads(raw)
-    except (ValueError, RecursionError) as exc:
-        raise FileError(p, f"GLB: its JSON chunk is not valid JSON ({_preview(str(exc))})") from None
+    except (ValueError, RecursionError):
+        return                  # trimesh's own error, wrapped by io.load ("cannot read as .glb: ...")
     _check_gltf_layout(p, doc, _buffer_sizes(p, doc, binary))
 
 
