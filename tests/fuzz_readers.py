@@ -40,11 +40,12 @@ import numpy as np
 _PER_INPUT_SECONDS = 10
 #: Seconds a new worker may take to import the readers' libraries (a loaded machine is slow to start one).
 _START_SECONDS = 300
-#: Peak memory reading a single input may add to the worker's resident memory (the seeds are a few KiB to 2 MB; the largest arrays a
-#: reader may make from them are a few MB). A higher peak is a failure: a header that makes a reader allocate
-#: for data the file does not hold.
+#: Peak memory reading a single input may add to the worker's resident memory (the seeds are a few KiB to
+#: 2 MB; the largest arrays a reader may make from them are a few MB). A higher peak is a failure: a header
+#: that makes a reader allocate for data the file does not hold.
 _MEMORY_GROWTH_MIB = 512
-#: Inputs one worker reads before a fresh one takes over (libE57 leaks about 0.3 MB per corrupt file it refuses).
+#: Inputs one worker reads before a fresh one takes over (reading mutated E57 files grew a process by about
+#: 0.3 MB a file, 1500 files measured; the source is not isolated).
 _WORKER_INPUTS = 2000
 _REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
@@ -442,7 +443,8 @@ def fuzz(seconds: float, seed: int, folder: Path, only: tuple = ()) -> list[str]
     finally:
         worker.stop()
     print(f"fuzz: {count} inputs over {len(names)} seed files in {seconds:.0f} s, {len(failures)} failures")
-    print("per suffix (inputs/read without error): " + ", ".join(f"{k} {n}/{r}" for k, (n, r) in sorted(counts.items())))
+    tallies = ", ".join(f"{k} {n}/{r}" for k, (n, r) in sorted(counts.items()))
+    print(f"per suffix (inputs/read without error): {tallies}")
     return failures
 
 
