@@ -445,6 +445,7 @@ class LasRecords:
         import struct
 
         self.path = p = Path(os.fspath(path))
+        _check_las_header(p)            # the same headers refused as by LasChunks and load_las
         with open(p, "rb") as fh:
             head = fh.read(375)
             if len(head) < 227 or head[:4] != b"LASF":
