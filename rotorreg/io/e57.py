@@ -138,6 +138,25 @@ def _check_scan_size(p: Path, header, index: int, n: int) -> None:
         raise FileError(p, f"scan {index} declares {n} points of constant fields in a file of {size} bytes")
 
 
+def _scan_fields(p: Path, header, index: int):
+    """``(count, coordinate fields to read, invalid-state field)`` of a scan, its declared size checked."""
+    fields = set(header.point_fields)
+    n = int(header.point_count)
+    if n == 0:
+        raise FileError(p, f"scan {index} holds no points")
+    _check_scan_size(p, header, index, n)
+    if {"cartesianX", "cartesianY", "cartesianZ"} <= fields:
+        names, state = ["cartesianX", "cartesianY", "cartesianZ"], "cartesianInvalidState"
+    elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= fields:
+        names, state = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"], "sphericalInvalidState"
+    else:
+        raise FileError(p, f"scan {index} has neither cartesianX/Y/Z nor sphericalRange/Azimuth/Elevation "
+                           f"fields; found: {', '.join(sorted(fields))}")
+    if state in fields:
+        names.append(state)
+    return n, names, state
+
+
 def _pose(header, p="E57 file"):
     """``(R (3, 3), t (3,))`` of a scan's pose (identity where the file gives none); ``p`` names the file."""
     from ..transform import rotation_entries
@@ -169,20 +188,7 @@ def load_e57(p: Path, *, scan=None, frame="world"):
     try:
         index = _pick(p, e57, scan)
         header = e57.get_header(index)
-        fields = set(header.point_fields)
-        n = header.point_count
-        if n == 0:
-            raise FileError(p, f"scan {index} holds no points")
-        _check_scan_size(p, header, index, n)
-        if {"cartesianX", "cartesianY", "cartesianZ"} <= fields:
-            names, state = ["cartesianX", "cartesianY", "cartesianZ"], "cartesianInvalidState"
-        elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= fields:
-            names, state = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"], "sphericalInvalidState"
-        else:
-            raise FileError(p, f"scan {index} has neither cartesianX/Y/Z nor sphericalRange/Azimuth/Elevation "
-                               f"fields; found: {', '.join(sorted(fields))}")
-        if state in fields:
-            names.append(state)
+        n, names, state = _scan_fields(p, header, index)
         try:
             with _quiet():
                 data, buffers = e57.make_buffers(names, n)
@@ -225,20 +231,7 @@ class E57Chunks:
         try:
             self.index = index = _pick(p, self._e57, scan)
             header = self._header = self._e57.get_header(index)
-            fields = set(header.point_fields)
-            self.count = int(header.point_count)
-            if self.count == 0:
-                raise FileError(p, f"scan {index} holds no points")
-            if {"cartesianX", "cartesianY", "cartesianZ"} <= fields:
-                names, state = ["cartesianX", "cartesianY", "cartesianZ"], "cartesianInvalidState"
-            elif {"sphericalRange", "sphericalAzimuth", "sphericalElevation"} <= fields:
-                names, state = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"], "sphericalInvalidState"
-            else:
-                raise FileError(p, f"scan {index} has neither cartesianX/Y/Z nor sphericalRange/Azimuth/Elevation "
-                                   f"fields; found: {', '.join(sorted(fields))}")
-            if state in fields:
-                names.append(state)
-            self._names, self._state = names, state
+            self.count, self._names, self._state = _scan_fields(p, header, index)
             self._pose = _pose(header) if frame == "world" else None
         except BaseException:
             self._e57.close()
