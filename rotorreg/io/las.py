@@ -764,7 +764,7 @@ def write_moved(source_path, out_path, transform, *, chunk: int = CHUNK_POINTS) 
         except OSError as exc:
             raise FileError(out_p, f"cannot write: {_one_line(exc)}") from exc
         try:
-            writer = laspy.LasWriter(fh, header=h, do_compress=compress, laz_backend=_laz_backends(laspy)[-1]
+            writer = laspy.LasWriter(fh, header=h, do_compress=compress, laz_backend=_laz_backends(laspy)[0]
                                      if compress else None)
         except Exception as exc:
             fh.close()
@@ -820,7 +820,7 @@ def save_las(tmp: Path, points: np.ndarray, faces, binary: bool) -> None:
     _quantise(tmp, pts, scales, offsets, rec.array, 0)
     compress = tmp.suffix.lower() == ".laz"
     with open(tmp, "wb") as fh, laspy.LasWriter(fh, header=header, do_compress=compress,
-                                                laz_backend=_laz_backends(laspy)[-1] if compress else None) as w:
+                                                laz_backend=_laz_backends(laspy)[0] if compress else None) as w:
         w.write_points(laspy.PackedPointRecord(rec.array, rec.point_format))
 
 
