@@ -228,8 +228,9 @@ def peak():
         if line.startswith('VmHWM:'):
             return int(line.split()[1]) / 1024
 import numpy, rotorreg.pipeline, rotorreg.stream, rotorreg.io, rotorreg.io.ply, rotorreg.recording
+rotorreg.kernel.compiled()        # the library's own code and data are not the data's memory
 if sys.argv[1].endswith('.e57'):
-    import pye57                  # the library's own code and data are not the data's memory
+    import pye57
 from rotorreg.pipeline import align_files
 base = peak()
 rep = align_files(sys.argv[1], sys.argv[2], stream=sys.argv[3] == 'stream')
