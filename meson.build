@@ -18,8 +18,8 @@ numpy_include = run_command(py, ['-c', 'import numpy; print(numpy.get_include())
 # on the same B. moments.c (the pass over the data): contraction allowed, built for the baseline and, on x86,
 # also for AVX2+FMA (the extension picks that one at import where the processor has both).
 # Threads (pthreads) share large problems and batches between the cores, without the GIL.
-common_args = cc.get_supported_arguments(['-fno-math-errno', '-Wno-missing-field-initializers',
-                                          '-Wno-unused-parameter'])
+common_args = cc.get_supported_arguments(['-fno-math-errno', '-Werror=implicit-function-declaration',
+                                          '-Wno-missing-field-initializers', '-Wno-unused-parameter'])
 moments_args = common_args + cc.get_supported_arguments(['-ffp-contract=fast', '-fopenmp-simd'])
 moments = [static_library('rotorreg_moments_base', 'rotorreg/_kernel/moments.c', pic: true,
                           c_args: moments_args + ['-DMOMENTS_VARIANT=base'])]

@@ -227,7 +227,7 @@ static double residual2(const double *n, const double *v)
 
 /* Jacobi eigen-solver of a symmetric 4x4 matrix (10 upper entries): eigenvalues ascending, vectors as columns.
  * Backward stable: exact to rounding even where eigenvalues are multiple. */
-static void jacobi4(const double *n, double lam[4], double V[4][4])
+void jacobi4(const double *n, double lam[4], double V[4][4])
 {
     double A[4][4];
     static const int idx[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};

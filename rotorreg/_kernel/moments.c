@@ -220,14 +220,6 @@ static void block_sums_avx2(kidx_t k, const double *x, const double *y, const do
 #endif
 
 /* Neumaier's compensated sum: the blocks' moments add up without a growing error. */
-static inline void kadd(double *s, double *c, double x)
-{
-    double t = *s + x;
-    if (fabs(*s) >= fabs(x)) *c += (*s - t) + x;
-    else *c += (x - t) + *s;
-    *s = t;
-}
-
 /* Moments of one problem in one pass over blocks of KERNEL_BLOCK points (the corrected two-pass algorithm per block,
  * without a second read of the data):
  *  - the first block is centred at its own mean (the only block read twice, from cache): that is the
@@ -283,40 +275,7 @@ static void range_moments(const problem_t *pr, int centre, kidx_t start, kidx_t 
             W += Wb;
             continue;
         }
-        double r[3], u[3];
-        for (int i = 0; i < 3; i++) {
-            r[i] = o[1 + i] / Wb;
-            u[i] = o[4 + i] / Wb;
-        }
-        /* the block's moments about its exact mean c + r */
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) kadd(&sum[3 * i + j], &comp[3 * i + j], o[7 + 3 * i + j] - Wb * r[i] * u[j]);
-        kadd(&sum[9], &comp[9], o[16] - Wb * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]));
-        kadd(&sum[10], &comp[10], o[17] - Wb * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]));
-        if (first) {
-            memcpy(ref_p, c, sizeof ref_p);
-            memcpy(ref_q, d, sizeof ref_q);
-            memcpy(ep, r, sizeof ep);
-            memcpy(eq, u, sizeof eq);
-            W = Wb;
-            first = 0;
-            continue;
-        }
-        /* Welford/Chan: merge the block's mean, as an offset from ref, into the running mean */
-        double Wn = W + Wb, f = Wb / Wn, g = W * Wb / Wn, dp[3], dq[3];
-        for (int i = 0; i < 3; i++) {
-            dp[i] = ((c[i] - ref_p[i]) + r[i]) - ep[i];
-            dq[i] = ((d[i] - ref_q[i]) + u[i]) - eq[i];
-        }
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) between[3 * i + j] += g * dp[i] * dq[j];
-        between[9] += g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
-        between[10] += g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
-        for (int i = 0; i < 3; i++) {
-            ep[i] += f * dp[i];
-            eq[i] += f * dq[i];
-        }
-        W = Wn;
+        merge_block(o, c, d, sum, comp, between, ref_p, ref_q, ep, eq, &W, &first);
     }
     for (int i = 0; i < 11; i++) out->M[i] = (sum[i] + comp[i]) + between[i];
     memcpy(out->ref_p, ref_p, sizeof ref_p);

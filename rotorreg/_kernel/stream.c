@@ -24,6 +24,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "kernel.h"
+
 #define SBLOCK 256
 #define STATE_LEN 47 /* W, ref_p, ref_q, ep, eq, sum[11], comp[11], between[11], started */
 
@@ -136,14 +138,6 @@ static inline void load_block(const coords_t *c, Py_ssize_t start, Py_ssize_t k,
     }
 }
 
-static inline void nadd(double *s, double *c, double x)
-{
-    double t = *s + x;
-    if (fabs(*s) >= fabs(x)) *c += (*s - t) + x;
-    else *c += (x - t) + *s;
-    *s = t;
-}
-
 /* o = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²] of one block (k ≤ SBLOCK), summed
  * in LANES interleaved partial sums (so that the loop runs in vector registers) added at the end. */
 #define NSUMS 17
@@ -223,41 +217,10 @@ static void chunk_moments(const coords_t *P, const coords_t *Q, const double *w,
             }
         }
         block_sums(k, bx, by, wb, c, d, o);
-        const double Wb = o[0];
-        if (!(Wb > 0)) continue;
-        double r[3], u[3];
-        for (int i = 0; i < 3; i++) {
-            r[i] = o[1 + i] / Wb;
-            u[i] = o[4 + i] / Wb;
-        }
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) nadd(&sum[3 * i + j], &comp[3 * i + j], o[7 + 3 * i + j] - Wb * r[i] * u[j]);
-        nadd(&sum[9], &comp[9], o[16] - Wb * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]));
-        nadd(&sum[10], &comp[10], o[17] - Wb * (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]));
-        if (first) {
-            memcpy(ref_p, c, 3 * sizeof(double));
-            memcpy(ref_q, d, 3 * sizeof(double));
-            memcpy(ep, r, 3 * sizeof(double));
-            memcpy(eq, u, 3 * sizeof(double));
-            *W = Wb;
-            st[46] = 1.0;
-            continue;
-        }
-        const double Wn = *W + Wb, f = Wb / Wn, g = *W * Wb / Wn;
-        double dp[3], dq[3];
-        for (int i = 0; i < 3; i++) {
-            dp[i] = ((c[i] - ref_p[i]) + r[i]) - ep[i];
-            dq[i] = ((d[i] - ref_q[i]) + u[i]) - eq[i];
-        }
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) between[3 * i + j] += g * dp[i] * dq[j];
-        between[9] += g * (dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]);
-        between[10] += g * (dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]);
-        for (int i = 0; i < 3; i++) {
-            ep[i] += f * dp[i];
-            eq[i] += f * dq[i];
-        }
-        *W = Wn;
+        if (!(o[0] > 0)) continue;
+        int start = st[46] == 0.0;
+        merge_block(o, c, d, sum, comp, between, ref_p, ref_q, ep, eq, W, &start);
+        st[46] = 1.0;
     }
 }
 
@@ -409,8 +372,8 @@ PyObject *py_stream_residuals(PyObject *self, PyObject *args)
         load_block(&P, s, k, bx);
         load_block(&Q, s, k, by);
         block_residuals(k, bx, by, w ? w + s : NULL, A, cp, cq, r2, sums);
-        nadd(&sa, &ca, sums[0]);
-        nadd(&sb, &cb, sums[1]);
+        kadd(&sa, &ca, sums[0]);
+        kadd(&sb, &cb, sums[1]);
         top = sums[2] > top ? sums[2] : top;
         if (ok == 'f') {
             float *o = (float *)ov.buf + s;

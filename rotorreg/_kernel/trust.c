@@ -24,6 +24,7 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "kernel.h"
 #include "trust.h"
 
 #define CERTIFIED_BELOW 1e-12 /* rotorreg.trust.CERTIFIED_BELOW */
@@ -71,57 +72,11 @@ static double max_eig3_below(const double M[3][3])
     return d > f ? d : f;
 }
 
-/* cyclic Jacobi eigen-solver of a symmetric 4x4: ascending mu, V[:, k] the eigenvector of mu[k] */
+/* eigen-decomposition of a symmetric 4x4: ascending mu, V[:, k] the eigenvector of mu[k] (kernel.c's Jacobi) */
 static void jacobi_eigen4(const double N[4][4], double mu[4], double V[4][4])
 {
-    double A[4][4];
-    memcpy(A, N, sizeof A);
-    for (int i = 0; i < 4; i++)
-        for (int j = 0; j < 4; j++) V[i][j] = i == j;
-    for (int sweep = 0; sweep < 60; sweep++) {
-        double off = 0.0, diag = 0.0;
-        for (int i = 0; i < 4; i++) {
-            diag += A[i][i] * A[i][i];
-            for (int j = i + 1; j < 4; j++) off += A[i][j] * A[i][j];
-        }
-        if (off <= 1e-36 * diag || off == 0.0) break;
-        for (int p = 0; p < 3; p++)
-            for (int q = p + 1; q < 4; q++) {
-                if (A[p][q] == 0.0) continue;
-                double theta = (A[q][q] - A[p][p]) / (2.0 * A[p][q]);
-                double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
-                if (!isfinite(theta)) t = 0.5 / theta;
-                double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
-                for (int k = 0; k < 4; k++) {          /* A <- J^T A J */
-                    double akp = A[k][p], akq = A[k][q];
-                    A[k][p] = c * akp - s * akq;
-                    A[k][q] = s * akp + c * akq;
-                }
-                for (int k = 0; k < 4; k++) {
-                    double apk = A[p][k], aqk = A[q][k];
-                    A[p][k] = c * apk - s * aqk;
-                    A[q][k] = s * apk + c * aqk;
-                }
-                for (int k = 0; k < 4; k++) {
-                    double vkp = V[k][p], vkq = V[k][q];
-                    V[k][p] = c * vkp - s * vkq;
-                    V[k][q] = s * vkp + c * vkq;
-                }
-            }
-    }
-    int order[4] = {0, 1, 2, 3};
-    for (int i = 1; i < 4; i++)
-        for (int j = i; j > 0 && A[order[j]][order[j]] < A[order[j - 1]][order[j - 1]]; j--) {
-            int tmp = order[j];
-            order[j] = order[j - 1];
-            order[j - 1] = tmp;
-        }
-    double W[4][4];
-    for (int k = 0; k < 4; k++) {
-        mu[k] = A[order[k]][order[k]];
-        for (int i = 0; i < 4; i++) W[i][k] = V[i][order[k]];
-    }
-    memcpy(V, W, sizeof W);
+    const double n[10] = {N[0][0], N[0][1], N[0][2], N[0][3], N[1][1], N[1][2], N[1][3], N[2][2], N[2][3], N[3][3]};
+    jacobi4(n, mu, V);
 }
 
 /* Horn's matrix in the basis T = [v, i(x)v, j(x)v, k(x)v] of the unit quaternion v: T^T N(B) T = N(R(v) B), so

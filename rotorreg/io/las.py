@@ -85,6 +85,17 @@ _HEADER_SIZES = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375}
 _LAZ_CHUNK_BUFFER = 1 << 26
 
 
+def _check_record_room(p: Path, count: int, length: int, room: int) -> None:
+    """The ``room`` bytes between the point data's offset and the EVLRs (or the end) hold exactly ``count``
+    records of ``length`` bytes (less than one record left over)."""
+    if room < count * length:
+        raise FileError(p, f"truncated: the header declares {count} point records of {length} bytes, "
+                           f"the file holds {max(room, 0) // length}")
+    if room - count * length >= length:
+        raise FileError(p, f"the header declares {count} point records but the file holds "
+                           f"{room // length} (point count disagrees with the header)")
+
+
 def _check_las_header(p: Path) -> None:
     """Refuse a LAS/LAZ file whose header contradicts the file before laspy reads it.
 
@@ -317,13 +328,7 @@ class LasChunks:
         h, p = self.header, self.path
         size = h.point_format.size
         end = int(h.start_of_first_evlr) if getattr(h, "number_of_evlrs", 0) else p.stat().st_size
-        room = end - int(h.offset_to_point_data)
-        if room < self.count * size:
-            raise FileError(p, f"truncated: the header declares {self.count} point records of {size} bytes, "
-                               f"the file holds {max(room, 0) // size}")
-        if room - self.count * size >= size:
-            raise FileError(p, f"the header declares {self.count} point records but the file holds "
-                               f"{room // size} (point count disagrees with the header)")
+        _check_record_room(p, self.count, size, end - int(h.offset_to_point_data))
 
     def records(self, size: int = CHUNK_POINTS):
         """Yield the point records (laspy ``ScaleAwarePointRecord``) in chunks of at most ``size``."""
@@ -475,13 +480,7 @@ class LasRecords:
         if self.count == 0:
             raise FileError(p, "no points: the header declares 0 point records, expected at least 1")
         end = int(evlr_start) if nevlr else p.stat().st_size
-        room = end - self._offset
-        if room < self.count * length:
-            raise FileError(p, f"truncated: the header declares {self.count} point records of {length} bytes, "
-                               f"the file holds {max(room, 0) // length}")
-        if room - self.count * length >= length:
-            raise FileError(p, f"the header declares {self.count} point records but the file holds "
-                               f"{room // length} (point count disagrees with the header)")
+        _check_record_room(p, self.count, length, end - self._offset)
 
     def integers(self, size: int = CHUNK_POINTS):
         """Yield the stored ``X, Y, Z`` as ``(k, 3)`` int32 views (valid until the next) of records read into a
