@@ -46,6 +46,7 @@ static inline const double *block_weights(const problem_t *pr, kidx_t start, kid
     return buf;
 }
 
+#if !(defined(__AVX2__) && defined(__FMA__))      /* the baseline build's; the AVX2+FMA build has its own below */
 /* Sums of one block of k points (columns x, y; weights w or NULL) shifted by a provisional centre (c, d):
  * out = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²]. */
 static void block_sums_plain(kidx_t k, const double *x, const double *y, const double *w, const double *c,
@@ -90,6 +91,7 @@ static void block_sums_plain(kidx_t k, const double *x, const double *y, const d
     out[7] = b00; out[8] = b01; out[9] = b02; out[10] = b10; out[11] = b11; out[12] = b12;
     out[13] = b20; out[14] = b21; out[15] = b22; out[16] = pp; out[17] = qq;
 }
+#endif
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
