@@ -822,7 +822,7 @@ static void *batch_job(void *arg)
 }
 
 /* fn on each of nt jobs (an array of `size`-byte records): the first on this thread, the others on their own */
-static void spawn_threads(void *(*fn)(void *), void *jobs, size_t size, int nt)
+static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int nt)
 {
     pthread_t tid[MAX_THREADS];
     int started[MAX_THREADS] = {0};
@@ -832,18 +832,6 @@ static void spawn_threads(void *(*fn)(void *), void *jobs, size_t size, int nt)
     for (int t = 1; t < nt; t++) {
         if (started[t]) pthread_join(tid[t], NULL);
         else fn(j + t * size);
-    }
-}
-
-/* spawn_threads for `work` points in all, without the GIL when the work is large enough to be worth the switch */
-static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int nt, npy_intp work)
-{
-    if (work > 4096) {
-        Py_BEGIN_ALLOW_THREADS
-        spawn_threads(fn, jobs, size, nt);
-        Py_END_ALLOW_THREADS
-    } else {
-        spawn_threads(fn, jobs, size, nt);
     }
 }
 
@@ -899,7 +887,13 @@ static PyObject *py_solve(PyObject *self, PyObject *args)
         batch_job_t j = {P, Q, W, nb, count, &next, centre, estimate, rows, 0, 1};
         jobs[t] = j;
     }
-    run_threads(batch_job, jobs, sizeof jobs[0], nt, count * n);
+    if (count * n > 4096) {
+        Py_BEGIN_ALLOW_THREADS
+        run_threads(batch_job, jobs, sizeof jobs[0], nt);
+        Py_END_ALLOW_THREADS
+    } else {
+        run_threads(batch_job, jobs, sizeof jobs[0], nt);
+    }
     int rescale = 0, ok = 1;
     for (int t = 0; t < nt; t++) {
         rescale |= jobs[t].rescale;
@@ -1092,7 +1086,13 @@ static PyObject *py_estimate(PyObject *self, PyObject *args)
                             nb > 0 ? PyArray_DATA(ga) : &gap1, nb > 0 ? PyArray_DATA(ia) : &its1, 0, 0};
         jobs[t] = j;
     }
-    run_threads(estimate_job, jobs, sizeof jobs[0], nt, count * n);
+    if (count * n > 4096) {
+        Py_BEGIN_ALLOW_THREADS
+        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+        Py_END_ALLOW_THREADS
+    } else {
+        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+    }
     int bad = 0, degenerate = 0;
     for (int t = 0; t < nt; t++) {
         bad |= jobs[t].bad;
