@@ -275,5 +275,6 @@ def test_streaming_holds_neither_file(tmp_path, suffix):
     assert out["memory"] > 2 * file_mib, f"the in-memory path grew by {out['memory']:.0f} MiB: the test proves nothing"
     # what streaming holds: the residuals for the median (8 bytes a pair up to 4M pairs) and a chunk per file
     # (text: a block of 8 MiB and what numpy's parser makes of it; E57: libE57's reader buffers, about 30 MiB)
+    # plus 8 MiB of the process's own working memory, which varies between builds (53-58 MiB seen for .npy)
     held = {".xyz": 40, ".e57": file_mib}.get(suffix, 0.5 * file_mib)
-    assert out["stream"] < held + 8 * n / 2**20, out
+    assert out["stream"] < held + 8 * n / 2**20 + 8, out
