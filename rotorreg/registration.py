@@ -580,6 +580,17 @@ class Registration(Transform):
     ``centroid_target``, ``n`` and, computed on first access only, ``residuals`` ((..., N) distances
     ``|target − T(source)|``), ``rmse`` (weighted by the weights, if given) and ``rmse_before``
     (the same for the identity transform).
+
+    The certificate and the uncertainty (:mod:`rotorreg.trust`, docs/uncertainty.md):
+
+    - ``optimality_gap``: ``(μ1 − λ(q)) / (μ1 − μ4)`` of Horn's matrix, 0 when the rotation is globally optimal;
+    - ``certified``: True where ``λ(q)·I − N`` is positive semidefinite up to rounding (the rotation is the
+      optimum);
+    - ``covariance``: (..., 6, 6) first-order covariance of ``(δθ, t)``, ``δθ`` the small-angle rotation error in
+      the target frame (``R_true = exp([δθ]×) R``, radians), ``t`` the translation (data units), for isotropic
+      noise estimated from the residuals; NaN without residual degrees of freedom.
+
+    The compiled fast path computes them with the fit (plain attributes); every other path on first use.
     """
 
     def __init__(self, *args, **kwargs):  # pragma: no cover - built by register() only
@@ -589,7 +600,10 @@ class Registration(Transform):
     def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
               centroid_source, centroid_target, source, target, weights, kernel="numpy", moments=None,
               has_scale=False, trust=None):
-        self = object.__new__(cls)
+        # with `trust` (the compiled fast path's) the trust attributes are plain ones of this class: no
+        # descriptor of theirs on the class, so that storing and reading them stay Python's fast attribute
+        # accesses; otherwise _DeferredTrust computes them on first use
+        self = object.__new__(cls if trust is not None else _DeferredTrust)
         self.kernel = kernel
         self._moments, self._has_scale, self._trust = moments, has_scale, trust
         self.rotation = rotation
@@ -719,25 +733,6 @@ class Registration(Transform):
     def _scalar(self, v):
         return v.item() if np.ndim(v) == 0 and hasattr(v, "item") else v
 
-    # cached on first use (functools.cached_property: later reads are plain attribute reads)
-
-    @functools.cached_property
-    def optimality_gap(self):
-        """``(μ1 − λ(q)) / (μ1 − μ4)`` of Horn's matrix: 0 when the rotation is globally optimal (rotorreg.trust)."""
-        return self._scalar(self._assessment()[1])
-
-    @functools.cached_property
-    def certified(self):
-        """True where ``λ(q)·I − N`` is positive semidefinite up to rounding: the rotation is the optimum."""
-        return self._scalar(self._assessment()[2])
-
-    @functools.cached_property
-    def covariance(self) -> np.ndarray:
-        """(..., 6, 6) first-order covariance of ``(δθ, t)``: ``δθ`` the small-angle rotation error in the
-        target frame (``R_true = exp([δθ]×) R``, radians), ``t`` the translation (data units); isotropic noise
-        estimated from the residuals (docs/uncertainty.md). NaN without residual degrees of freedom."""
-        return self._assessment()[4]
-
     @property
     def noise_sigma(self):
         """The estimated noise standard deviation of a pair of average weight: ``√(Σ w r² / ((3n − 6)·w̄))``
@@ -797,6 +792,23 @@ class Registration(Transform):
         if self.robust is not None:
             d["robust"] = dict(self.robust)
         return d
+
+
+class _DeferredTrust(Registration):
+    """A :class:`Registration` whose certificate and uncertainty are computed on first use (every path but the
+    compiled fast one; functools.cached_property: later reads are plain attribute reads)."""
+
+    @functools.cached_property
+    def optimality_gap(self):
+        return self._scalar(self._assessment()[1])
+
+    @functools.cached_property
+    def certified(self):
+        return self._scalar(self._assessment()[2])
+
+    @functools.cached_property
+    def covariance(self) -> np.ndarray:
+        return self._assessment()[4]
 
 
 def error_statistics(e) -> dict:

@@ -351,3 +351,20 @@ def test_fast_path_carries_the_assessment_of_the_reference(scale):
         assert fast.noise_sigma == pytest.approx(ref.noise_sigma, rel=1e-6, abs=1e-300)
         assert fast.to_dict()["uncertainty"]["rotation_deg"]["worst"] == pytest.approx(
             ref.to_dict()["uncertainty"]["rotation_deg"]["worst"], rel=1e-6)
+
+
+def test_fast_path_trust_attributes_are_plain_and_the_rest_deferred():
+    """On the compiled fast path the certificate and covariance are plain instance attributes, with no descriptor of
+    theirs on the class (so storing and reading them are Python's specialised attribute accesses: the ≤ 5% budget);
+    every other path's result computes them on first use."""
+    _kernel_or_skip()
+    rng = np.random.default_rng(3)
+    P, Q, _, _ = _noisy(rng, n=200, sigma=1e-3)
+    fast = rotorreg.register(P, Q)
+    assert isinstance(fast, rotorreg.Registration)
+    for name in ("certified", "covariance", "optimality_gap"):
+        assert name in vars(fast) and not any(name in vars(k) for k in type(fast).__mro__)
+    slow = rotorreg.register(P, Q, weights=np.ones(len(P)))
+    assert isinstance(slow, rotorreg.Registration) and "certified" not in vars(slow)
+    assert slow.certified is True and "certified" in vars(slow)
+    np.testing.assert_allclose(slow.covariance, fast.covariance, rtol=1e-6, atol=1e-6 * np.abs(fast.covariance).max())
