@@ -787,9 +787,11 @@ static void write_estimate(const estimate_t *e, double *row)
     rotation_entries(e->q, row + O_R);
 }
 
+/* The jobs of one call lie side by side (one cache line may hold two): each works on a copy and writes its
+ * flags back once, so no thread writes a line another reads (false sharing stopped the threads scaling). */
 static void *batch_job(void *arg)
 {
-    batch_job_t *j = (batch_job_t *)arg;
+    batch_job_t job = *(batch_job_t *)arg, *j = &job;
     npy_intp begin, end;
     while (next_chunk(j->next, j->count, &begin, &end)) {
         for (npy_intp i = begin; i < end; i += LANES) {        /* moments, then LANES estimates at a time */
@@ -818,6 +820,8 @@ static void *batch_job(void *arg)
             }
         }
     }
+    ((batch_job_t *)arg)->rescale = job.rescale;
+    ((batch_job_t *)arg)->ok = job.ok;
     return NULL;
 }
 
@@ -999,7 +1003,7 @@ typedef struct {
 
 static void *estimate_job(void *arg)
 {
-    estimate_job_t *j = (estimate_job_t *)arg;
+    estimate_job_t job = *(estimate_job_t *)arg, *j = &job;     /* a copy: see batch_job */
     npy_intp begin, end;
     while (next_chunk(j->next, j->count, &begin, &end)) {
         for (npy_intp i = begin; i < end; i += LANES) {        /* LANES problems at a time */
@@ -1036,6 +1040,8 @@ static void *estimate_job(void *arg)
             }
         }
     }
+    ((estimate_job_t *)arg)->bad = job.bad;
+    ((estimate_job_t *)arg)->degenerate = job.degenerate;
     return NULL;
 }
 
