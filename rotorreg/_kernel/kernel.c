@@ -43,7 +43,9 @@
 /* ---------------------------------------------------------------------------------------------------------- */
 /* threads and the moments variant                                                                             */
 
-static kidx_t per_thread = 65536;   /* points per thread at least (threads(): tests, benchmarks) */
+/* points per thread at least (threads(): tests, benchmarks). Starting a thread costs tens of microseconds on a
+ * virtual machine (measured: 2 threads at 20,000 points took 107 us against 42 us on one; at 1e5, 166 against 265) */
+static kidx_t per_thread = 32768;
 static long cores = 1;         /* set at import */
 
 int thread_count(kidx_t work)

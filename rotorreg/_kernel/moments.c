@@ -50,8 +50,9 @@ static inline const double *block_weights(const problem_t *pr, kidx_t start, kid
 /* Sums of one block of k points (columns x, y; weights w or NULL) shifted by a provisional centre (c, d):
  * out = [W, Σw(x−c) (3), Σw(y−d) (3), Σw(x−c)(y−d)ᵀ (9), Σw|x−c|², Σw|y−d|²]. */
 static void block_sums_plain(kidx_t k, const double *x, const double *y, const double *w, const double *c,
-                                const double *d, double *out)
+                                const double *d, double *out, int prefetch)
 {
+    (void)prefetch;
     const double c0 = c[0], c1 = c[1], c2 = c[2], d0 = d[0], d1 = d[1], d2 = d[2];
     double W = 0, r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
     double b00 = 0, b01 = 0, b02 = 0, b10 = 0, b11 = 0, b12 = 0, b20 = 0, b21 = 0, b22 = 0, pp = 0, qq = 0;
@@ -120,12 +121,18 @@ static inline void load_soa(const double *a, __m256d *X, __m256d *Y, __m256d *Z)
 /* pass 1 for one array over `full` groups of four points: buf (x4 y4 z4 per group) = wm (a − cen), where wm
  * is w for the source (weighted) and 1 for the target; S = Σ w (a − cen) per coordinate; returns Σ w |a − cen|² */
 static inline double shift_soa(kidx_t full, const double *a, const double *w, int weigh, const double *cen,
-                               double *buf, double *S)
+                               double *buf, double *S, int prefetch)
 {
     const __m256d C0 = _mm256_set1_pd(cen[0]), C1 = _mm256_set1_pd(cen[1]), C2 = _mm256_set1_pd(cen[2]);
     __m256d S0 = _mm256_setzero_pd(), S1 = S0, S2 = S0, SQ = S0;
     for (kidx_t g = 0; g < full; g++) {
         __m256d X, Y, Z;
+        /* the next block's rows, 1.5 cache lines per group, while this one is computed: from memory the pass
+         * otherwise waits on each block (a prefetch never faults, past the end included) */
+        if (prefetch) {
+            __builtin_prefetch(a + 12 * g + 3 * KERNEL_BLOCK, 0, 3);
+            __builtin_prefetch(a + 12 * g + 3 * KERNEL_BLOCK + 8, 0, 3);
+        }
         load_soa(a + 12 * g, &X, &Y, &Z);
         X = _mm256_sub_pd(X, C0);
         Y = _mm256_sub_pd(Y, C1);
@@ -159,13 +166,13 @@ static inline double shift_soa(kidx_t full, const double *a, const double *w, in
 }
 
 static void block_sums_avx2(kidx_t k, const double *x, const double *y, const double *w, const double *c,
-                            const double *d, double *out)
+                            const double *d, double *out, int prefetch)
 {
     double xb[3 * KERNEL_BLOCK + 12] __attribute__((aligned(32))), yb[3 * KERNEL_BLOCK + 12] __attribute__((aligned(32)));
     const kidx_t full = k / 4, groups = (k + 3) / 4;
     double r[3], u[3];
-    double pp = shift_soa(full, x, w, 1, c, xb, r);
-    double qq = shift_soa(full, y, w, 0, d, yb, u);
+    double pp = shift_soa(full, x, w, 1, c, xb, r, prefetch);
+    double qq = shift_soa(full, y, w, 0, d, yb, u, prefetch);
     double W = (double)k;
     if (w) {
         __m256d WS = _mm256_setzero_pd();
@@ -235,8 +242,15 @@ typedef struct {
     double W, ref_p[3], ref_q[3], ep[3], eq[3], M[11];
 } partial_t;
 
+/* Problems of this many points and more are read from memory, not cache: their blocks are prefetched (measured:
+ * 20% faster at 1e6 points, 5% slower at 1e5, which stay in cache) */
+#ifndef PREFETCH_FROM
+#define PREFETCH_FROM 200000
+#endif
+
 static void range_moments(const problem_t *pr, int centre, kidx_t start, kidx_t end, partial_t *out)
 {
+    const int prefetch = pr->n >= PREFETCH_FROM;
     double bx[3 * KERNEL_BLOCK], by[3 * KERNEL_BLOCK], bw[KERNEL_BLOCK];
     double sum[11] = {0}, comp[11] = {0}, between[11] = {0};
     double W = 0.0, ref_p[3] = {0, 0, 0}, ref_q[3] = {0, 0, 0}, ep[3] = {0, 0, 0}, eq[3] = {0, 0, 0};
@@ -270,7 +284,7 @@ static void range_moments(const problem_t *pr, int centre, kidx_t start, kidx_t 
             else
                 for (int j = 0; j < 3; j++) c[j] = d[j] = 0.0;
         }
-        block_sums(k, x, y, w, c, d, o);
+        block_sums(k, x, y, w, c, d, o, prefetch);
         double Wb = o[0];
         if (!centre || !(Wb > 0)) {
             for (int i = 0; i < 11; i++) kadd(&sum[i], &comp[i], o[7 + i]);
@@ -361,7 +375,7 @@ static void small_moments(const problem_t *pr, int centre, moments_t *m)
         c[0] = s0 / n; c[1] = s1 / n; c[2] = s2 / n;
         d[0] = t0 / n; d[1] = t1 / n; d[2] = t2 / n;
     }
-    block_sums(n, x, y, NULL, c, d, o);
+    block_sums(n, x, y, NULL, c, d, o, 0);
     double W = o[0], r[3] = {0, 0, 0}, u[3] = {0, 0, 0};
     if (centre)
         for (int i = 0; i < 3; i++) {
