@@ -33,7 +33,7 @@ endif
 py.extension_module(
   '_ckernel',
   ['rotorreg/_kernel/kernel.c', 'rotorreg/_kernel/residuals.c', 'rotorreg/_kernel/stream.c',
-   'rotorreg/_kernel/trust.c'],
+   'rotorreg/_kernel/trust.c', 'rotorreg/_kernel/threads.c'],
   c_args: kernel_args,
   link_with: moments,
   dependencies: [py.dependency(), dependency('threads')],

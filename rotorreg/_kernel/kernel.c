@@ -22,7 +22,6 @@
 
 #include <float.h>
 #include <math.h>
-#include <pthread.h>
 #include <string.h>
 #include <unistd.h>
 
@@ -827,20 +826,6 @@ static void *batch_job(void *arg)
     return NULL;
 }
 
-/* fn on each of nt jobs (an array of `size`-byte records): the first on this thread, the others on their own */
-static void run_threads(void *(*fn)(void *), void *jobs, size_t size, int nt)
-{
-    pthread_t tid[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
-    char *j = (char *)jobs;
-    for (int t = 1; t < nt; t++) started[t] = pthread_create(&tid[t], NULL, fn, j + t * size) == 0;
-    fn(j);
-    for (int t = 1; t < nt; t++) {
-        if (started[t]) pthread_join(tid[t], NULL);
-        else fn(j + t * size);
-    }
-}
-
 static const char solve_doc[] =
     "solve(P, Q, W, centre, estimate) -> (rows, rescale, ok)\n\n"
     "Moments (and, if `estimate`, the rotor estimate) of every problem of (..., N, 3) arrays P, Q (float32 or\n"
@@ -895,10 +880,10 @@ static PyObject *py_solve(PyObject *self, PyObject *args)
     }
     if (count * n > 4096) {
         Py_BEGIN_ALLOW_THREADS
-        run_threads(batch_job, jobs, sizeof jobs[0], nt);
+        run_jobs(batch_job, jobs, sizeof jobs[0], nt);
         Py_END_ALLOW_THREADS
     } else {
-        run_threads(batch_job, jobs, sizeof jobs[0], nt);
+        run_jobs(batch_job, jobs, sizeof jobs[0], nt);
     }
     int rescale = 0, ok = 1;
     for (int t = 0; t < nt; t++) {
@@ -1096,10 +1081,10 @@ static PyObject *py_estimate(PyObject *self, PyObject *args)
     }
     if (count * n > 4096) {
         Py_BEGIN_ALLOW_THREADS
-        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+        run_jobs(estimate_job, jobs, sizeof jobs[0], nt);
         Py_END_ALLOW_THREADS
     } else {
-        run_threads(estimate_job, jobs, sizeof jobs[0], nt);
+        run_jobs(estimate_job, jobs, sizeof jobs[0], nt);
     }
     int bad = 0, degenerate = 0;
     for (int t = 0; t < nt; t++) {

@@ -29,6 +29,10 @@ void problem_moments_avx2(const problem_t *pr, int centre, moments_t *m);
 /* Threads for `work` points: 1 below a size worth sharing, else up to the cores (kernel.c). */
 int thread_count(kidx_t work);
 
+/* fn on each of nt jobs (an array of `size`-byte records): the first on the calling thread, the others on threads
+ * of their own; all finished on return (threads.c) */
+void run_jobs(void *(*fn)(void *), void *jobs, size_t size, int nt);
+
 /* The report's residual pass (residuals.c): a method of the module, declared here for kernel.c's table. */
 #ifdef Py_PYTHON_H
 extern const char distances_doc[];

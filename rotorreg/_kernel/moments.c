@@ -7,7 +7,6 @@
  */
 #define _POSIX_C_SOURCE 200809L
 #include <math.h>
-#include <pthread.h>
 #include <string.h>
 
 #include "kernel.h"
@@ -405,21 +404,14 @@ void problem_moments(const problem_t *pr, int centre, moments_t *m)
     range_job_t jobs[MAX_THREADS];
     if (nt > 1) {              /* split at block boundaries, merge in order */
         kidx_t blocks = (pr->n + KERNEL_BLOCK - 1) / KERNEL_BLOCK;
-        pthread_t tid[MAX_THREADS];
-        int started[MAX_THREADS] = {0};
         for (int t = 0; t < nt; t++) {
             jobs[t].pr = pr;
             jobs[t].centre = centre;
             jobs[t].start = (blocks * t / nt) * KERNEL_BLOCK;
             jobs[t].end = t == nt - 1 ? pr->n : (blocks * (t + 1) / nt) * KERNEL_BLOCK;
-            if (t > 0) started[t] = pthread_create(&tid[t], NULL, range_job, &jobs[t]) == 0;
         }
-        range_job(&jobs[0]);
-        for (int t = 1; t < nt; t++) {
-            if (started[t]) pthread_join(tid[t], NULL);
-            else range_job(&jobs[t]);
-            merge_partial(&jobs[0].part, &jobs[t].part, centre);
-        }
+        run_jobs(range_job, jobs, sizeof jobs[0], nt);
+        for (int t = 1; t < nt; t++) merge_partial(&jobs[0].part, &jobs[t].part, centre);
     } else {
         range_moments(pr, centre, 0, pr->n, &jobs[0].part);
     }
