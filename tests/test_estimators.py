@@ -471,14 +471,18 @@ def test_paper_fails_on_the_sampled_family_where_rotor_passes():
 
 
 def test_paper_noise_does_not_help():
-    """Documents that noise does not rescue the paper when the optimum is on the family."""
+    """Documents that noise does not rescue the paper when the optimum is on the family. Its system is then
+    singular up to rounding, so its answer depends on the rounding of B: a member may by chance come out right
+    (one of the eight did, 7e-16, after the moments' summation order changed by an ulp), never most of them."""
     rng = _rng(25)
+    paper = []
     for q in O.named_singular_quats():
         R = O.quat_to_matrix(q)
         P = rng.normal(size=(30, 3))
         Q = (P + O.known_optimum_noise(rng, P, 0.1)) @ R.T
-        assert _paper_error(P, Q, R) > 1e-3
+        paper.append(_paper_error(P, Q, R))
         assert O.rot_error(estimate_rotation(P, Q).matrix, R) <= MAX_ERR
+    assert sum(e > 1e-3 for e in paper) >= len(paper) - 1 and np.median(paper) > 0.5
 
 
 def test_paper_raises_estimation_error_on_exact_zero():

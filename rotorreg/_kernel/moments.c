@@ -223,8 +223,71 @@ static void block_sums_avx2(kidx_t k, const double *x, const double *y, const do
     out[17] = qq;
 }
 #define block_sums block_sums_avx2
+
+/* the four sums of the lanes of a, b, c, d: [Σa, Σb, Σc, Σd] */
+static inline __m256d hsum4x4(__m256d a, __m256d b, __m256d c, __m256d d)
+{
+    __m256d ab = _mm256_hadd_pd(a, b), cd = _mm256_hadd_pd(c, d);      /* [a01, b01, a23, b23], [c01, d01, ...] */
+    return _mm256_add_pd(_mm256_permute2f128_pd(ab, cd, 0x20), _mm256_permute2f128_pd(ab, cd, 0x31));
+}
+
+/* Uncentred sums of a few points (a batch member of estimate_rotation): out = [B (9), Σ|x|², Σ|y|²] in one loop
+ * with every accumulator in a register (no shift, so no buffer and no second pass). The last 1-3 points: the last
+ * four points loaded again with the lanes already summed zeroed (a zero adds nothing), or, below four points, a
+ * zero-padded copy. */
+static void small_uncentred(kidx_t k, const double *x, const double *y, double *out)
+{
+    __m256d B00 = _mm256_setzero_pd(), B01 = B00, B02 = B00, B10 = B00, B11 = B00, B12 = B00, B20 = B00, B21 = B00,
+            B22 = B00, SP = B00, SQ = B00;
+    const kidx_t full = k / 4, rest = k - 4 * full;
+    double px[12], py[12];
+    __m256d keep = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    for (kidx_t g = 0; g <= full; g++) {
+        const double *a = x + 12 * g, *b = y + 12 * g;
+        if (g == full) {
+            if (!rest) break;
+            if (full) {            /* points k-4 .. k-1: the first 4 - rest of them are summed already */
+                a = x + 3 * (k - 4);
+                b = y + 3 * (k - 4);
+                keep = _mm256_castsi256_pd(_mm256_set_epi64x(-1, rest > 1 ? -1 : 0, rest > 2 ? -1 : 0, 0));
+            } else {
+                for (int i = 0; i < 12; i++) {
+                    px[i] = i < 3 * rest ? a[i] : 0.0;
+                    py[i] = i < 3 * rest ? b[i] : 0.0;
+                }
+                a = px;
+                b = py;
+            }
+        }
+        __m256d X0, X1, X2, Y0, Y1, Y2;
+        load_soa(a, &X0, &X1, &X2);
+        load_soa(b, &Y0, &Y1, &Y2);
+        if (g == full) {
+            X0 = _mm256_and_pd(X0, keep); X1 = _mm256_and_pd(X1, keep); X2 = _mm256_and_pd(X2, keep);
+            Y0 = _mm256_and_pd(Y0, keep); Y1 = _mm256_and_pd(Y1, keep); Y2 = _mm256_and_pd(Y2, keep);
+        }
+        B00 = _mm256_fmadd_pd(X0, Y0, B00); B01 = _mm256_fmadd_pd(X0, Y1, B01); B02 = _mm256_fmadd_pd(X0, Y2, B02);
+        B10 = _mm256_fmadd_pd(X1, Y0, B10); B11 = _mm256_fmadd_pd(X1, Y1, B11); B12 = _mm256_fmadd_pd(X1, Y2, B12);
+        B20 = _mm256_fmadd_pd(X2, Y0, B20); B21 = _mm256_fmadd_pd(X2, Y1, B21); B22 = _mm256_fmadd_pd(X2, Y2, B22);
+        SP = _mm256_fmadd_pd(X2, X2, _mm256_fmadd_pd(X1, X1, _mm256_fmadd_pd(X0, X0, SP)));
+        SQ = _mm256_fmadd_pd(Y2, Y2, _mm256_fmadd_pd(Y1, Y1, _mm256_fmadd_pd(Y0, Y0, SQ)));
+    }
+    _mm256_storeu_pd(out, hsum4x4(B00, B01, B02, B10));
+    _mm256_storeu_pd(out + 4, hsum4x4(B11, B12, B20, B21));
+    out[8] = hsum4(B22);
+    out[9] = hsum4(SP);
+    out[10] = hsum4(SQ);
+}
 #else
 #define block_sums block_sums_plain
+
+static void small_uncentred(kidx_t k, const double *x, const double *y, double *out)
+{
+    double o[18];
+    const double zero[3] = {0, 0, 0};
+    block_sums_plain(k, x, y, NULL, zero, zero, o, 0);
+    memcpy(out, o + 7, 11 * sizeof(double));
+}
 #endif
 
 /* Neumaier's compensated sum: the blocks' moments add up without a growing error. */
@@ -365,7 +428,17 @@ static void small_moments(const problem_t *pr, int centre, moments_t *m)
     const double *x = (const double *)pr->p, *y = (const double *)pr->q;
     const kidx_t n = pr->n;
     double c[3] = {0, 0, 0}, d[3] = {0, 0, 0}, o[18];
-    if (centre) {
+    if (!centre) {
+        double u[11];
+        small_uncentred(n, x, y, u);
+        memcpy(m->b, u, 9 * sizeof(double));
+        m->spp = u[9];
+        m->sqq = u[10];
+        for (int i = 0; i < 3; i++) m->cp[i] = m->cq[i] = 0.0;
+        m->total = (double)n;
+        return;
+    }
+    {
         double s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0;
         for (kidx_t i = 0; i < n; i++) {
             s0 += x[3 * i]; s1 += x[3 * i + 1]; s2 += x[3 * i + 2];
