@@ -597,9 +597,10 @@ class Registration(Transform):
         raise TypeError("Registration objects are made by rotorreg.register()")
 
     @classmethod
-    def _make(cls, rotation, translation, scale, quaternion, *, degeneracy, iterations, method,
+    def _make(cls, rotation, translation, scale, quaternion, degeneracy, iterations, method,
               centroid_source, centroid_target, source, target, weights, kernel="numpy", moments=None,
               has_scale=False, trust=None):
+        # (positional too: the fast path passes all by position, which binds several times faster than by name)
         # with `trust` (the compiled fast path's) the trust attributes are plain ones of this class: no
         # descriptor of theirs on the class, so that storing and reading them stay Python's fast attribute
         # accesses; otherwise _DeferredTrust computes them on first use
@@ -939,9 +940,10 @@ def _register_fast(source, target, scale, allow_degenerate):
     if out is None or not (allow_degenerate or out[4] >= DEGENERATE_BELOW):
         return None
     R, t, s, q, gap, iterations, cp, cq = out[:8]
-    return Registration._make(R, t, s, q, degeneracy=gap, iterations=iterations, method="rotor", centroid_source=cp,
-                              centroid_target=cq, source=source, target=target, weights=None, kernel="compiled",
-                              has_scale=scale, trust=out[10])
+    # _make(rotation, translation, scale, quaternion, degeneracy, iterations, method, centroid_source,
+    #       centroid_target, source, target, weights, kernel, moments, has_scale, trust)
+    return Registration._make(R, t, s, q, gap, iterations, "rotor", cp, cq, source, target, None, "compiled", None,
+                              scale, out[10])
 
 
 def _register_arrays(P, Q, w, scale, method) -> Registration:
