@@ -119,8 +119,9 @@ static inline void load_soa(const double *a, __m256d *X, __m256d *Y, __m256d *Z)
 
 /* pass 1 for one array over `full` groups of four points: buf (x4 y4 z4 per group) = wm (a − cen), where wm
  * is w for the source (weighted) and 1 for the target; S = Σ w (a − cen) per coordinate; returns Σ w |a − cen|² */
-static inline double shift_soa(kidx_t full, const double *a, const double *w, int weigh, const double *cen,
-                               double *buf, double *S, int prefetch)
+static inline __attribute__((always_inline)) double shift_soa_body(kidx_t full, const double *a, const double *w,
+                                                                    int weigh, const double *cen, double *buf,
+                                                                    double *S, int prefetch)
 {
     const __m256d C0 = _mm256_set1_pd(cen[0]), C1 = _mm256_set1_pd(cen[1]), C2 = _mm256_set1_pd(cen[2]);
     __m256d S0 = _mm256_setzero_pd(), S1 = S0, S2 = S0, SQ = S0;
@@ -162,6 +163,16 @@ static inline double shift_soa(kidx_t full, const double *a, const double *w, in
     S[1] = hsum4(S1);
     S[2] = hsum4(S2);
     return hsum4(SQ);
+}
+
+/* shift_soa_body with the weights and the prefetch decided once, outside the loop (the compiler keeps both tests
+ * inside it otherwise: 4 of ~30 instructions per group) */
+static double shift_soa(kidx_t full, const double *a, const double *w, int weigh, const double *cen, double *buf,
+                        double *S, int prefetch)
+{
+    if (w) return prefetch ? shift_soa_body(full, a, w, weigh, cen, buf, S, 1)
+                           : shift_soa_body(full, a, w, weigh, cen, buf, S, 0);
+    return prefetch ? shift_soa_body(full, a, NULL, 0, cen, buf, S, 1) : shift_soa_body(full, a, NULL, 0, cen, buf, S, 0);
 }
 
 static void block_sums_avx2(kidx_t k, const double *x, const double *y, const double *w, const double *c,
