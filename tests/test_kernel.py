@@ -445,10 +445,19 @@ def test_uniform_weights_of_any_scale_change_nothing(w, kernel, use):
     assert _angle(one.rotation, plain.rotation[1]) <= 1e-15
 
 
-def test_interleaved_batch_estimates_are_the_scalar_bits():
-    """A batch is estimated four problems at a time (interleaved, branch-free Newton); every member gets the
-    scalar estimator's bits on its B, hard members included (redone by the scalar path: a collinear set,
-    target = −source, B = 0, a far point), whatever its place in the batch."""
+@pytest.mark.parametrize("lanes", ["best", "baseline"])      # AVX2 vectors of four lanes (x86), plain C lanes
+def test_interleaved_batch_estimates_are_the_scalar_bits(lanes):
+    """A batch is estimated four problems at a time (interleaved, branch-free Newton; on x86 the four lanes in AVX
+    vectors); every member gets the scalar estimator's bits on its B, hard members included (redone by the scalar
+    path: a collinear set, target = −source, B = 0, a far point), whatever its place in the batch."""
+    CK.use_moments(lanes)
+    try:
+        _interleaved_bits()
+    finally:
+        CK.use_moments("best")
+
+
+def _interleaved_bits():
     rng = np.random.default_rng(15)
     n_b = 1003
     P = rng.standard_normal((n_b, 10, 3)) * 10 ** rng.uniform(-3, 3, (n_b, 1, 1))

@@ -57,6 +57,7 @@ int thread_count(kidx_t work)
 }
 
 static void (*problem_moments)(const problem_t *, int, moments_t *) = problem_moments_base;
+static int lanes_avx2 = 0;      /* the estimator's four lanes in AVX vectors (rotor_estimate_lanes) */
 
 static const char *choose_moments(void)
 {
@@ -64,6 +65,7 @@ static const char *choose_moments(void)
     __builtin_cpu_init();
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
         problem_moments = problem_moments_avx2;
+        lanes_avx2 = 1;
         return "avx2";
     }
 #endif
@@ -525,6 +527,157 @@ static void newton_down_lanes(int quartic, const double *b, const double *c, con
     }
 }
 
+#if defined(HAVE_MOMENTS_AVX2) && defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+/* The lanes' loops with the four lanes in one AVX vector: the same IEEE operations in the same order as the scalar
+ * loops above (no fused multiply-add: -ffp-contract=off, and intrinsics only), so the same bits, in a quarter of
+ * the instructions. Chosen at import where the processor has AVX2 (choose_moments), as the AVX2 moments are. */
+#include <immintrin.h>
+#define HAVE_LANES_AVX2 1
+#define AVX2_FN __attribute__((target("avx2")))
+
+AVX2_FN static inline __m256d sel(__m256d mask, __m256d yes, __m256d no)
+{
+    return _mm256_blendv_pd(no, yes, mask);
+}
+
+/* newton_down_lanes, vectorised */
+AVX2_FN static void newton_down_avx2(int quartic, const double *b, const double *c, const double *d, double *x,
+                                     const double *tol, const double *lo, double *dp_out, int *its_out)
+{
+    const __m256d zero = _mm256_setzero_pd(), two = _mm256_set1_pd(2.0), three = _mm256_set1_pd(3.0),
+                  four = _mm256_set1_pd(4.0), one = _mm256_set1_pd(1.0);
+    const __m256d B = _mm256_loadu_pd(b), C = _mm256_loadu_pd(c), D = _mm256_loadu_pd(d), TOL = _mm256_loadu_pd(tol),
+                  LO = _mm256_loadu_pd(lo);
+    __m256d X = _mm256_loadu_pd(x), DP = zero, ITS = zero, ACT = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        __m256d P, DPn;
+        if (quartic) {
+            P = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(
+                    _mm256_add_pd(X, zero), X), B), X), C), X), D);
+            DPn = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(four, X), zero),
+                                                                         X), _mm256_mul_pd(two, B)), X), C);
+        } else {
+            P = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(X, B), X), C), X), D);
+            DPn = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(three, X), _mm256_mul_pd(two, B)), X), C);
+        }
+        DP = sel(ACT, DPn, DP);
+        __m256d STEP = _mm256_div_pd(P, DPn);
+        __m256d GO = _mm256_and_pd(ACT, _mm256_and_pd(_mm256_cmp_pd(DPn, zero, _CMP_GT_OQ),
+                                                      _mm256_cmp_pd(STEP, TOL, _CMP_GT_OQ)));
+        __m256d XN = _mm256_sub_pd(X, STEP);
+        XN = sel(_mm256_cmp_pd(XN, LO, _CMP_LT_OQ), LO, XN);
+        X = sel(GO, XN, X);
+        ITS = _mm256_add_pd(ITS, _mm256_and_pd(GO, one));
+        ACT = GO;
+        if (!_mm256_movemask_pd(GO)) break;
+    }
+    double its[LANES];
+    _mm256_storeu_pd(x, X);
+    _mm256_storeu_pd(dp_out, DP);
+    _mm256_storeu_pd(its, ITS);
+    for (int l = 0; l < LANES; l++) its_out[l] = (int)its[l];
+}
+
+/* cholesky_inverse in four lanes: n as 10 vectors (entry by entry), m = mu + shift already added; returns the
+ * lanes' ok as a mask */
+AVX2_FN static __m256d cholesky_inverse_avx2(const __m256d *n, __m256d m, __m256d *g)
+{
+    const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0),
+                  neg = _mm256_castsi256_pd(_mm256_set1_epi64x((long long)0x8000000000000000ULL));
+#define NEG(a) _mm256_xor_pd(a, neg)
+#define MUL _mm256_mul_pd
+#define ADD _mm256_add_pd
+#define SUB _mm256_sub_pd
+#define DIV _mm256_div_pd
+    __m256d d0 = SUB(m, n[0]);
+    __m256d ok = _mm256_cmp_pd(d0, zero, _CMP_GT_OQ);
+    __m256d l00 = _mm256_sqrt_pd(sel(ok, d0, one));
+    __m256d l10 = DIV(NEG(n[1]), l00), l20 = DIV(NEG(n[2]), l00), l30 = DIV(NEG(n[3]), l00);
+    __m256d d1 = SUB(SUB(m, n[4]), MUL(l10, l10));
+    ok = _mm256_and_pd(ok, _mm256_cmp_pd(d1, zero, _CMP_GT_OQ));
+    __m256d l11 = _mm256_sqrt_pd(sel(ok, d1, one));
+    __m256d l21 = DIV(SUB(NEG(n[5]), MUL(l20, l10)), l11);
+    __m256d l31 = DIV(SUB(NEG(n[6]), MUL(l30, l10)), l11);
+    __m256d d2 = SUB(SUB(SUB(m, n[7]), MUL(l20, l20)), MUL(l21, l21));
+    ok = _mm256_and_pd(ok, _mm256_cmp_pd(d2, zero, _CMP_GT_OQ));
+    __m256d l22 = _mm256_sqrt_pd(sel(ok, d2, one));
+    __m256d l32 = DIV(SUB(SUB(NEG(n[8]), MUL(l30, l20)), MUL(l31, l21)), l22);
+    __m256d d3 = SUB(SUB(SUB(SUB(m, n[9]), MUL(l30, l30)), MUL(l31, l31)), MUL(l32, l32));
+    ok = _mm256_and_pd(ok, _mm256_cmp_pd(d3, zero, _CMP_GT_OQ));
+    __m256d l33 = _mm256_sqrt_pd(sel(ok, d3, one));
+    __m256d x00 = DIV(one, l00), x11 = DIV(one, l11), x22 = DIV(one, l22), x33 = DIV(one, l33);
+    __m256d x10 = MUL(MUL(NEG(l10), x00), x11);
+    __m256d x21 = MUL(MUL(NEG(l21), x11), x22);
+    __m256d x32 = MUL(MUL(NEG(l32), x22), x33);
+    __m256d x20 = MUL(NEG(ADD(MUL(l20, x00), MUL(l21, x10))), x22);
+    __m256d x31 = MUL(NEG(ADD(MUL(l31, x11), MUL(l32, x21))), x33);
+    __m256d x30 = MUL(NEG(ADD(ADD(MUL(l30, x00), MUL(l31, x10)), MUL(l32, x20))), x33);
+    g[0] = ADD(ADD(ADD(MUL(x00, x00), MUL(x10, x10)), MUL(x20, x20)), MUL(x30, x30));
+    g[1] = ADD(ADD(MUL(x10, x11), MUL(x20, x21)), MUL(x30, x31));
+    g[2] = ADD(MUL(x20, x22), MUL(x30, x32));
+    g[3] = MUL(x30, x33);
+    g[4] = ADD(ADD(MUL(x11, x11), MUL(x21, x21)), MUL(x31, x31));
+    g[5] = ADD(MUL(x21, x22), MUL(x31, x32));
+    g[6] = MUL(x31, x33);
+    g[7] = ADD(MUL(x22, x22), MUL(x32, x32));
+    g[8] = MUL(x32, x33);
+    g[9] = MUL(x33, x33);
+#undef NEG
+#undef MUL
+#undef ADD
+#undef SUB
+#undef DIV
+    return ok;
+}
+
+/* the shift search and the inverse iteration of top_eigenvector in four lanes (rotor_estimate_lanes' loops):
+ * g[l] the lanes' last factor inverses, ok[l] whether a shift was found; m (mu + shift) is not needed after */
+AVX2_FN static void top_eigen_avx2(const double n[LANES][10], const double *mu, const double *delta,
+                                   double g[LANES][10], int *ok)
+{
+    __m256d N[10], G[10], Gn[10];
+    for (int i = 0; i < 10; i++) {
+        N[i] = _mm256_set_pd(n[3][i], n[2][i], n[1][i], n[0][i]);
+        G[i] = _mm256_setzero_pd();
+    }
+    const __m256d MU = _mm256_loadu_pd(mu), DELTA = _mm256_loadu_pd(delta), zero = _mm256_setzero_pd(),
+                  one = _mm256_set1_pd(1.0), two = _mm256_set1_pd(2.0), growth = _mm256_set1_pd(SHIFT_GROWTH);
+    __m256d SHIFT = DELTA, ACT = _mm256_castsi256_pd(_mm256_set1_epi64x(-1)), OK = zero;
+    for (int t = 0; t < SHIFT_TRIES; t++) {
+        __m256d OKn = cholesky_inverse_avx2(N, _mm256_add_pd(MU, SHIFT), Gn);
+        OK = sel(ACT, OKn, OK);
+        for (int i = 0; i < 10; i++) G[i] = sel(ACT, Gn[i], G[i]);
+        __m256d GROW = _mm256_andnot_pd(OKn, ACT);
+        SHIFT = sel(GROW, _mm256_mul_pd(SHIFT, growth), SHIFT);
+        ACT = GROW;
+        if (!_mm256_movemask_pd(GROW)) break;
+    }
+    __m256d M = _mm256_add_pd(MU, SHIFT), DONE = _mm256_xor_pd(OK, _mm256_castsi256_pd(_mm256_set1_epi64x(-1)));
+    ACT = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    for (int t = 0; t < NEWTON_CAP; t++) {
+        __m256d TR = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(G[0], G[4]), G[7]), G[9]);
+        __m256d STEP = sel(_mm256_cmp_pd(TR, zero, _CMP_NEQ_UQ), _mm256_div_pd(one, TR), zero);
+        __m256d CONT = _mm256_andnot_pd(DONE, _mm256_and_pd(ACT, _mm256_cmp_pd(STEP, _mm256_mul_pd(two, DELTA),
+                                                                                 _CMP_GT_OQ)));
+        ACT = CONT;
+        if (!_mm256_movemask_pd(CONT)) break;
+        __m256d MNEW = _mm256_sub_pd(M, STEP);
+        __m256d OKn = cholesky_inverse_avx2(N, _mm256_add_pd(MNEW, zero), Gn);
+        DONE = _mm256_or_pd(DONE, _mm256_andnot_pd(OKn, CONT));
+        __m256d UPD = _mm256_and_pd(CONT, OKn);
+        M = sel(UPD, MNEW, M);
+        for (int i = 0; i < 10; i++) G[i] = sel(UPD, Gn[i], G[i]);
+    }
+    double gs[10][LANES], oks[LANES];
+    for (int i = 0; i < 10; i++) _mm256_storeu_pd(gs[i], G[i]);
+    _mm256_storeu_pd(oks, OK);
+    for (int l = 0; l < LANES; l++) {
+        for (int i = 0; i < 10; i++) g[l][i] = gs[i][l];
+        ok[l] = oks[l] != 0.0;      /* an all-ones mask is a NaN: != 0 */
+    }
+}
+#endif
+
 static void rotor_estimate_lanes(const double *const b_in[LANES], const double *bound, estimate_t *out)
 {
     double b[LANES][9], n[LANES][10], c2[LANES], c1[LANES], c0[LANES], fro[LANES], mu[LANES], tol[LANES],
@@ -562,8 +715,6 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
         tol[l] = 4.0 * EPS * fro[l];
         lo[l] = INV_SQRT3 * fro[l];
     }
-    newton_down_lanes(1, c2, c1, c0, mu, tol, lo, dp, its);
-    /* top_eigenvector in every lane */
     double g[LANES][10], m[LANES], delta[LANES], shift[LANES], v[LANES][4];
     int ok[LANES], act[LANES], done[LANES];
     for (int l = 0; l < LANES; l++) {
@@ -572,6 +723,15 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
         act[l] = 1;
         ok[l] = 0;
     }
+#ifdef HAVE_LANES_AVX2
+    if (lanes_avx2) {
+        newton_down_avx2(1, c2, c1, c0, mu, tol, lo, dp, its);
+        top_eigen_avx2((const double(*)[10])n, mu, delta, g, ok);
+        goto vectors;
+    }
+#endif
+    newton_down_lanes(1, c2, c1, c0, mu, tol, lo, dp, its);
+    /* top_eigenvector in every lane */
     for (int t = 0; t < SHIFT_TRIES; t++) {
         int any = 0;
         for (int l = 0; l < LANES; l++) {
@@ -613,6 +773,9 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
         }
         if (!any) break;
     }
+#ifdef HAVE_LANES_AVX2
+vectors:;
+#endif
     static const int col[4][4] = {{0, 1, 2, 3}, {1, 4, 5, 6}, {2, 5, 7, 8}, {3, 6, 8, 9}};
     double mu1[LANES], a1[LANES], cq[LANES], dq[LANES], nu[LANES], tolc[LANES], loc[LANES], dq2[LANES];
     int itc[LANES];
@@ -642,7 +805,12 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
         tolc[l] = tol[l];
         loc[l] = -mu1[l] / 3.0;
     }
-    newton_down_lanes(0, mu1, cq, dq, nu, tolc, loc, dq2, itc);
+#ifdef HAVE_LANES_AVX2
+    if (lanes_avx2)
+        newton_down_avx2(0, mu1, cq, dq, nu, tolc, loc, dq2, itc);
+    else
+#endif
+        newton_down_lanes(0, mu1, cq, dq, nu, tolc, loc, dq2, itc);
     for (int l = 0; l < LANES; l++) {
         double mu2 = (-mu1[l] / 3.0 > nu[l]) ? -mu1[l] / 3.0 : nu[l];
         double dp1 = (4.0 * mu1[l] * mu1[l] + 2.0 * c2[l]) * mu1[l] + c1[l];
@@ -1117,6 +1285,7 @@ static PyObject *py_use_moments(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "s", &name)) return NULL;
     if (strcmp(name, "baseline") == 0) {
         problem_moments = problem_moments_base;
+        lanes_avx2 = 0;
         Py_RETURN_NONE;
     }
     if (strcmp(name, "best") == 0) {
