@@ -939,11 +939,10 @@ def _register_fast(source, target, scale, allow_degenerate):
     out = kernel.register_single(source, target, scale, _TRUST_ON_FAST_PATH)
     if out is None or not (allow_degenerate or out[4] >= DEGENERATE_BELOW):
         return None
-    R, t, s, q, gap, iterations, cp, cq = out[:8]
     # _make(rotation, translation, scale, quaternion, degeneracy, iterations, method, centroid_source,
     #       centroid_target, source, target, weights, kernel, moments, has_scale, trust)
-    return Registration._make(R, t, s, q, gap, iterations, "rotor", cp, cq, source, target, None, "compiled", None,
-                              scale, out[10])
+    return Registration._make(out[0], out[1], out[2], out[3], out[4], out[5], "rotor", out[6], out[7], source, target,
+                              None, "compiled", None, scale, out[10])
 
 
 def _register_arrays(P, Q, w, scale, method) -> Registration:
