@@ -245,6 +245,26 @@ def test_threaded_pass_equals_the_single_thread_pass():
     assert np.array_equal(fast[1], CK.estimate(Pb, Qb, True)[1])     # per problem: the same bits
 
 
+def test_prefetched_pass_of_a_large_problem_matches_a_long_double_oracle():
+    """From 200,000 points the pass prefetches the next block (its own build of the block loop, weighted or not):
+    its centred moments match sums in long double."""
+    rng = np.random.default_rng(16)
+    n = 250_001
+    P = rng.standard_normal((n, 3)) * [1, 2, 3] + [1e3, -50, 7]
+    Q = P @ _rot(rng).T + 5 + 1e-3 * rng.standard_normal(P.shape)
+    W = rng.uniform(size=n)
+    for w in (None, W):
+        row = CK.solve(P, Q, w, True, False)[0]
+        wl = np.ones(n, np.longdouble) if w is None else w.astype(np.longdouble)
+        Pl, Ql = P.astype(np.longdouble), Q.astype(np.longdouble)
+        cp, cq = (wl[:, None] * Pl).sum(0) / wl.sum(), (wl[:, None] * Ql).sum(0) / wl.sum()
+        B = np.einsum("n,ni,nj->ij", wl, Pl - cp, Ql - cq)
+        assert np.abs(row[:9] - B.ravel().astype(float)).max() <= 64 * EPS * float(np.abs(B).max())
+        assert np.abs(row[11:14] - cp.astype(float)).max() <= 4 * EPS * 1e3
+        spp = float(np.einsum("n,ni,ni->", wl, Pl - cp, Pl - cp))
+        assert abs(row[9] - spp) <= 64 * EPS * spp
+
+
 def test_large_offset_all_paths_agree(use):
     """At offset 1e12, weights=None, weights=ones and the batched path give the same rotation (once 4e-8 rad
     apart): every path refines its centre by the residual mean."""
