@@ -419,9 +419,8 @@ static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
         out->mu1 = 0.0; out->gap = 0.0; out->ok = 1;
         return;
     }
-    int e;
-    frexp(m, &e);
-    double scale = ldexp(1.0, -e), b[9], n[10];
+    int e = kfrexp_exp(m);
+    double scale = kpow2(-e), b[9], n[10];
     for (int i = 0; i < 9; i++) b[i] = b_in[i] * scale;
     horn_matrix(b, n);
     double fro2 = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2] + b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
@@ -432,7 +431,7 @@ static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
     double fro = sqrt(fro2);
     double mu = SQRT3 * fro;
     if (bound >= 0) {
-        double hs = ldexp(bound, -e);
+        double hs = kldexp(bound, -e);
         if (hs < mu) mu = hs;
     }
     double tol = 4.0 * EPS * fro;
@@ -480,7 +479,7 @@ static void rotor_estimate(const double *b_in, double bound, estimate_t *out)
         }
     }
     memcpy(out->q, v, sizeof v);
-    out->mu1 = ldexp(mu1, e);
+    out->mu1 = kldexp(mu1, e);
     out->gap = gap;
     out->iterations = its;
     out->ok = ok;
@@ -692,8 +691,8 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
             finite &= isfinite(b_in[l][i]) != 0;
         }
         redo[l] = !finite || m == 0;
-        frexp(redo[l] ? 1.0 : m, &e[l]);
-        double scale = ldexp(1.0, -e[l]);
+        e[l] = kfrexp_exp(redo[l] ? 1.0 : m);
+        double scale = kpow2(-e[l]);
         for (int i = 0; i < 9; i++) b[l][i] = b_in[l][i] * scale;
         if (redo[l])
             for (int i = 0; i < 9; i++) b[l][i] = i % 4 == 0 ? 0.5 : 0.0;     /* a harmless stand-in */
@@ -709,7 +708,7 @@ static void rotor_estimate_lanes(const double *const b_in[LANES], const double *
         fro[l] = sqrt(fro2);
         mu[l] = SQRT3 * fro[l];
         if (bound[l] >= 0) {
-            double hs = ldexp(bound[l], -e[l]);
+            double hs = kldexp(bound[l], -e[l]);
             if (hs < mu[l]) mu[l] = hs;
         }
         tol[l] = 4.0 * EPS * fro[l];
@@ -822,7 +821,7 @@ vectors:;
             continue;
         }
         memcpy(out[l].q, v[l], sizeof v[l]);
-        out[l].mu1 = ldexp(mu1[l], e[l]);
+        out[l].mu1 = kldexp(mu1[l], e[l]);
         out[l].gap = gap;
         out[l].iterations = its[l];
         out[l].ok = ok[l];

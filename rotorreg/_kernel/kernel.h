@@ -5,6 +5,8 @@
 
 #include <math.h>
 #include <stddef.h>
+#include <stdint.h>
+#include <string.h>
 
 typedef ptrdiff_t kidx_t;
 
@@ -42,6 +44,35 @@ PyObject *py_distances(PyObject *self, PyObject *args);
 /* Jacobi eigen-solver of a symmetric 4x4 matrix given by its 10 upper entries, row by row: eigenvalues ascending,
  * eigenvectors as the columns of V (kernel.c; trust.c uses it too). */
 void jacobi4(const double *n, double lam[4], double V[4][4]);
+
+/* 2^k exactly: ldexp(1, k) without a library call in the normal range */
+static inline double kpow2(int k)
+{
+    if (k < -1022 || k > 1023) return ldexp(1.0, k);
+    uint64_t u = (uint64_t)(k + 1023) << 52;
+    double d;
+    memcpy(&d, &u, sizeof d);
+    return d;
+}
+
+/* ldexp(x, k): one multiplication where 2^k is a normal double (exact, or rounded once, as ldexp rounds) */
+static inline double kldexp(double x, int k)
+{
+    return k >= -1022 && k <= 1023 ? x * kpow2(k) : ldexp(x, k);
+}
+
+/* frexp(m, &e)'s e, from the bits where m is a normal double */
+static inline int kfrexp_exp(double m)
+{
+    uint64_t u;
+    memcpy(&u, &m, sizeof u);
+    int b = (int)((u >> 52) & 0x7ff), e;
+    if (b == 0 || b == 0x7ff) {
+        frexp(m, &e);
+        return e;
+    }
+    return b - 1022;
+}
 
 /* Compensated (Neumaier) addition: *s + x with the rounding error kept in *c. */
 static inline void kadd(double *s, double *c, double x)

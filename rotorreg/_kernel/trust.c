@@ -100,19 +100,9 @@ static double project(const double *b, const double *v, double C[3][3], double g
     return N[0][0];
 }
 
-/* 2^k, exactly, without a library call in the normal range */
-static double pow2(int k)
-{
-    if (k < -1022 || k > 1023) return ldexp(1.0, k);
-    uint64_t u = (uint64_t)(k + 1023) << 52;
-    double d;
-    memcpy(&d, &u, sizeof d);
-    return d;
-}
-
 static double times2(double x, int k)
 {
-    return k ? ldexp(x, k) : x;
+    return k ? kldexp(x, k) : x;
 }
 
 /* rotorreg.trust.assess for one problem; rss NaN: not given */
@@ -124,9 +114,9 @@ static void assess(const double *b_in, double spp, double sqq, double total, dou
     double m = 0.0;
     for (int i = 0; i < 9; i++) m = fabs(b_in[i]) > m ? fabs(b_in[i]) : m;
     int e = 0;
-    if (m > 0 && isfinite(m)) frexp(m, &e);
+    if (m > 0 && isfinite(m)) e = kfrexp_exp(m);
     int plain = e > -1000 && e < 1000;     /* 2^±e normal: scale by multiplying */
-    double b[9], down = pow2(-e), up = pow2(e);
+    double b[9], down = kpow2(-e), up = kpow2(e);
     for (int i = 0; i < 9; i++) b[i] = plain ? b_in[i] * down : ldexp(b_in[i], -e);
     double nq = 1.0 / sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3]);
     double q[4] = {q_in[0] * nq, q_in[1] * nq, q_in[2] * nq, q_in[3] * nq};
