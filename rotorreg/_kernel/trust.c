@@ -91,13 +91,19 @@ static double project(const double *b, const double *v, double C[3][3], double g
     double bp[9];
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) bp[3 * i + j] = R[3 * i] * b[j] + R[3 * i + 1] * b[3 + j] + R[3 * i + 2] * b[6 + j];
-    double N[4][4];
-    horn4(bp, N);
-    for (int a = 0; a < 3; a++) {
-        g[a] = N[a + 1][0];
-        for (int c = 0; c < 3; c++) C[a][c] = N[a + 1][c + 1];
-    }
-    return N[0][0];
+    /* Horn's matrix of bp (horn4), its first column below lambda and its lower 3x3, entry by entry */
+    double bxx = bp[0], bxy = bp[1], bxz = bp[2], byx = bp[3], byy = bp[4], byz = bp[5], bzx = bp[6], bzy = bp[7],
+           bzz = bp[8];
+    g[0] = byz - bzy;
+    g[1] = bzx - bxz;
+    g[2] = bxy - byx;
+    C[0][0] = bxx - byy - bzz;
+    C[0][1] = C[1][0] = bxy + byx;
+    C[0][2] = C[2][0] = bzx + bxz;
+    C[1][1] = -bxx + byy - bzz;
+    C[1][2] = C[2][1] = byz + bzy;
+    C[2][2] = -bxx - byy + bzz;
+    return bxx + byy + bzz;
 }
 
 static double times2(double x, int k)
