@@ -48,6 +48,7 @@ import numpy as np
 
 from .errors import DependencyError, FileError, InputError
 from .files import OutputGroup
+from .transform import Transform
 
 __all__ = [
     "Recording",
@@ -614,6 +615,16 @@ def open_recording(path) -> Recording | NullRecording:
 _HIST_BINS = 16
 _CHUNK = 1 << 20
 _SCALE_COLORS = _ramp((np.arange(_HIST_BINS) + 0.5) / _HIST_BINS)
+# the colour scale's geometry (see _Pair._scale): its bars' x, the colour bar under them, the numbers under it
+_SCALE_BW, _SCALE_HEIGHT = 3.0 / (_HIST_BINS + 1), 1.0
+_SCALE_X = (np.arange(_HIST_BINS + 1) + 0.5) * _SCALE_BW
+_SCALE_BAR = np.empty((_HIST_BINS + 1, 2, 2))
+_SCALE_BAR[:, :, 0] = _SCALE_X[:, None]
+_SCALE_BAR[:, 0, 1], _SCALE_BAR[:, 1, 1] = 0.10, 0.16
+_SCALE_POS = np.array([[0.0, 0.32], [0.5 * _HIST_BINS * _SCALE_BW, 0.32], [_HIST_BINS * _SCALE_BW, 0.32],
+                       [_SCALE_X[-1], 0.5]])
+_SCALE_OUTLIER_COLORS = np.vstack([_SCALE_COLORS, np.array([OUTLIER_COLOR], dtype=np.uint8)])
+_SCALE_MORE_COLORS = np.vstack([_SCALE_COLORS, _RAMP[-1:].astype(np.uint8)])
 
 
 def _ui_radius(points: float) -> list:
@@ -646,6 +657,53 @@ def _diagonal(bounds) -> float:
     return 0.0 if bounds is None else float(np.linalg.norm(bounds[1] - bounds[0]))
 
 
+def _apply(P, R, t, s) -> np.ndarray:
+    """``s · P Rᵀ + t`` with the arithmetic of :meth:`Transform.apply` (the same bits), in place."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        A = P @ R.T
+        if s != 1.0:
+            A *= s
+        A += t
+    return A
+
+
+def _layer_stats(*clouds):
+    """``([bounds of each cloud], [centroid of the first two])`` of ``(N, 3)`` clouds of one ``N``: one
+    transposed copy, then one reduction per statistic (a reduction down the columns of ``(N, 3)`` is slow).
+    Bounds as :func:`_cloud_bounds` (``None`` for no finite point), centroids as :func:`_centroid`."""
+    n = len(clouds[0])
+    X = np.empty((len(clouds), 3, n))
+    for i, P in enumerate(clouds):
+        X[i] = P.T
+    if n:
+        lo, hi = X.min(axis=2), X.max(axis=2)
+        if np.isfinite(lo).all() and np.isfinite(hi).all():
+            sums = X[:2].sum(axis=2) / n
+            return [(lo[i], hi[i]) for i in range(len(clouds))], [sums[0], sums[1]]
+    return [_cloud_bounds(P) for P in clouds], [_centroid(P) for P in clouds[:2]]
+
+
+def _finite_colors(m: np.ndarray, vmax: float) -> np.ndarray:
+    """:func:`residual_colors` of finite float64 magnitudes ``m >= 0`` (fewer passes, the same colours)."""
+    if not (vmax > 0 and math.isfinite(vmax)):
+        return residual_colors(m, vmax=vmax)
+    u = m / vmax
+    np.clip(u, 0.0, 1.0, out=u)
+    u *= len(_LUT) - 1
+    u += 0.5
+    return _LUT[u.astype(np.intp)]
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D array without NaN, non-empty: one partition."""
+    n = len(a)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
 class _Pair:
     """One aligned pair, checked, subsampled and shifted, ready to log (all arrays in the shifted frame).
 
@@ -671,10 +729,19 @@ class _Pair:
         R, t, s = _single_transform(transform)
         self.up = check_up(up)
         n = self.n = len(src)
+        self.subsampled = n > int(max_points)
+        A_all = None                                  # T(source) of all points, when it is computed anyway
         if residuals is None:
             cached = getattr(transform, "residuals", None)
-            mags = np.asarray(cached) if isinstance(cached, np.ndarray) and cached.shape == (n,) else \
-                _residual_magnitudes(transform, src, tgt)
+            if isinstance(cached, np.ndarray) and cached.shape == (n,):
+                mags = np.asarray(cached)
+            elif not self.subsampled and n <= _CHUNK and type(transform).apply is Transform.apply:
+                A_all = _apply(src, R, t, s)          # Transform.apply's arithmetic: the same residuals
+                with np.errstate(invalid="ignore", over="ignore"):
+                    d = A_all - tgt
+                    mags = np.sqrt(np.einsum("ij,ij->i", d, d))
+            else:
+                mags = _residual_magnitudes(transform, src, tgt)
         else:
             mags = _magnitudes(residuals)
             if mags.shape != (n,):
@@ -689,7 +756,6 @@ class _Pair:
         self.robust = getattr(transform, "robust", None)
 
         # subsample (the same indices in all layers: they correspond by index)
-        self.subsampled = n > int(max_points)
         idx = _even_subsample(n, int(max_points)) if self.subsampled else None
         pick = (lambda a: a[idx]) if self.subsampled else (lambda a: a)
         S, Q, m = pick(src), pick(tgt), pick(mags)
@@ -699,17 +765,16 @@ class _Pair:
             self.faces.append(None if faces is None or self.subsampled else _faces(faces, len(pts)))
         self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
 
-        # the bounds and the aligned points (unshifted: the shift is decided by :meth:`place`)
-        sb, tb = _cloud_bounds(S), _cloud_bounds(Q)
+        # the bounds, centroids and aligned points (unshifted: the shift is decided by :meth:`place`)
+        A = A_all if A_all is not None else _apply(S, R, t, s)
+        (sb, tb, ab), (c, cq) = _layer_stats(S, Q, A)
         bounds_st = _merge(sb, tb)
-        with np.errstate(invalid="ignore", over="ignore"):
-            A = np.einsum("ij,kj->ik", S, s * R) + t
         self._S64, self._Q64, self._A64 = S, Q, A
         self._f32 = None
         if compact and not place and not _shift_for(bounds_st).any():
             self._f32 = self._shifted(np.zeros(3))
             self._S64 = self._Q64 = self._A64 = None
-        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, _cloud_bounds(A)
+        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, ab
 
         # residual scale
         size = _diagonal(tb) or _diagonal(bounds_st)
@@ -726,30 +791,36 @@ class _Pair:
             self.range_rule = f"{RESIDUAL_RANGE_FRACTION:.0%} of the target's bounding-box diagonal"
         if not (self.vmax >= 0 and np.isfinite(self.vmax)):
             raise InputError(f"expected `residual_range` > 0, got {residual_range}")
-        self.colors = residual_colors(m, vmax=self.vmax)
+        all_finite = mags.dtype == np.float64 and bool(np.isfinite(mags).all())
+        self.colors = _finite_colors(m, self.vmax) if all_finite else residual_colors(m, vmax=self.vmax)
         self.inliers = None if inliers is None else pick(inliers)
 
         # correspondences: drawn from the source in its own pose to the target
         li = _even_subsample(self.k, int(max_lines))
         self.line_idx = li
         # axes of the source frame at its centroid, and mapped by T
-        c = self._c = _centroid(S)
+        self._c = c
         self.axis_length = 0.2 * (_diagonal(sb) or 1.0)
-        self.offset = _centroid(Q) - c   # source → target, in *before*
+        self.offset = cq - c   # source → target, in *before*
         with np.errstate(invalid="ignore", over="ignore"):
             self._c_al64 = s * (R @ c) + t
         self.R, self.t, self.s = R, t, s
         self.size = size
         self.summary, self.title = summary, title
         # what the residuals give (the full arrays are not kept: a prepared pair is sent between processes)
-        fin = mags[np.isfinite(mags)]
+        fin = mags if all_finite else mags[np.isfinite(mags)]
         rmse = getattr(transform, "rmse", None)
         self.rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
         self.max = float(fin.max()) if fin.size else None
         self.degeneracy = getattr(transform, "degeneracy", None)
-        self.inlier_fraction = None if inliers is None else float(inliers.mean())
-        self._scale_fields = self._scale(mags, inliers)
-        self._md = self._markdown_rows(transform, fin, inliers)
+        self.inlier_count = None if inliers is None else int(np.count_nonzero(inliers))
+        self.inlier_fraction = None if inliers is None else self.inlier_count / n
+        if inliers is None:
+            self._scale_fields = self._scale(fin, None)
+        else:   # the histogram of the finite inliers; every outlier in the last bar
+            self._scale_fields = self._scale(fin[inliers if all_finite else inliers[np.isfinite(mags)]],
+                                             n - self.inlier_count)
+        self._md = self._markdown_rows(transform, fin)
         if place:
             self.place(shift, previous_shift)
 
@@ -852,49 +923,50 @@ class _Pair:
                 ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
                                                     "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self, mags, all_inliers):
-        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
+    def _scale(self, m, outliers):
+        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers.
+
+        ``m``: the finite residuals to count (of the inliers, with ``outliers`` the number of outliers, all
+        counted in the last bar; else the last bar counts those above the scale).
+        """
         nb, vmax = _HIST_BINS, self.vmax
-        width, height = 3.0, 1.0
-        bw = width / (nb + 1)
-        m = mags
-        fin = np.isfinite(m)
-        if all_inliers is not None:
-            over, m = int((~all_inliers).sum()), m[all_inliers & fin]
-            over_color, over_label = OUTLIER_COLOR, "outliers"
+        if outliers is not None:
+            over, colors, over_label = outliers, _SCALE_OUTLIER_COLORS, "outliers"
         else:
-            over, m = int((m[fin] > vmax).sum()), m[fin]
-            over_color, over_label = tuple(_RAMP[-1].astype(int)), "more"
+            over, colors, over_label = int(np.count_nonzero(m > vmax)), _SCALE_MORE_COLORS, "more"
+        counts = np.empty(nb + 1, dtype=np.int64)
         if vmax > 0:  # bincount: several times faster than np.histogram on small pairs
             b = (m[m <= vmax] * (nb / vmax)).astype(np.intp)
-            counts = np.bincount(np.minimum(b, nb - 1), minlength=nb)
+            np.minimum(b, nb - 1, out=b)
+            counts[:nb] = np.bincount(b, minlength=nb)
         else:
-            counts = np.zeros(nb, dtype=np.int64)
+            counts[:nb] = 0
             counts[0] = len(m) - over
-        counts = np.append(counts, over)
-        x = (np.arange(nb + 1) + 0.5) * bw
-        h = counts / max(1, counts.max()) * height
-        colors = np.vstack([_SCALE_COLORS, np.array([over_color], dtype=np.uint8)])
+        counts[nb] = over
         nz = np.flatnonzero(counts)
-        # the colour bar under the baseline, then the bars (y points down in 2D views)
+        h = counts[nz] / max(1, int(counts.max())) * _SCALE_HEIGHT
+        x = _SCALE_X[nz]
+        # the colour bar under the baseline (constant), then the bars (y points down in 2D views)
         bar = np.empty((nb + 1 + len(nz), 2, 2))
-        bar[:nb + 1, :, 0] = x[:, None]
-        bar[:nb + 1, 0, 1], bar[:nb + 1, 1, 1] = 0.10, 0.16
-        bar[nb + 1:, :, 0] = x[nz, None]
-        bar[nb + 1:, 0, 1], bar[nb + 1:, 1, 1] = 0.0, -np.maximum(h[nz], 0.01)
+        bar[:nb + 1] = _SCALE_BAR
+        bar[nb + 1:, :, 0] = x[:, None]
+        bar[nb + 1:, 0, 1], bar[nb + 1:, 1, 1] = 0.0, -np.maximum(h, 0.01)
         pos = np.empty((4 + len(nz), 2))
-        pos[:3, 0], pos[:3, 1] = (0.0, 0.5 * nb * bw, nb * bw), 0.32
-        pos[3] = x[-1], 0.5
-        pos[4:, 0], pos[4:, 1] = x[nz], -h[nz] - 0.08
+        pos[:4] = _SCALE_POS
+        pos[4:, 0], pos[4:, 1] = x, -h - 0.08
         labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(c) for c in counts[nz].tolist()]
-        return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.vstack([colors, colors[nz]]),
-                                                    "radii": [0.42 * bw]}),
+        return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.concatenate([colors, colors[nz]]),
+                                                    "radii": [0.42 * _SCALE_BW]}),
                 ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
                                                   "radii": [0.01], "show_labels": [True]})]
 
-    def _markdown_rows(self, T, fin, all_inliers) -> tuple:
+    def _markdown_rows(self, T, fin) -> tuple:
         """The summary rows before and after the shift's (which :meth:`markdown` adds), as ``(head, tail)``."""
-        axis, angle = T.axis_angle
+        quaternion = T.quaternion
+        w, x, y, z = (float(v) for v in np.asarray(quaternion, dtype=np.float64).reshape(4))
+        v = math.sqrt(x * x + y * y + z * z)           # Transform.axis_angle, in floats
+        angle = 2.0 * math.atan2(v, w)
+        axis = (x / v, y / v, z / v) if v > 0 else (1.0, 0.0, 0.0)
         rows = [
             ("source", f"blue {_rgb(SOURCE_COLOR)}, in its own pose (*before*)"),
             ("target", f"orange {_rgb(TARGET_COLOR)}; dimmed under the aligned points in *after*"),
@@ -906,19 +978,19 @@ class _Pair:
         rows.append(("rmse", (f"before {_fmt(before)} → " if before is not None else "")
                      + (f"after **{_fmt(rmse)}**" if rmse is not None else "n/a")))
         if fin.size:
-            rows.append(("residual max / median", f"{_fmt(fin.max())} / {_fmt(float(np.median(fin)))}"))
+            rows.append(("residual max / median", f"{_fmt(self.max)} / {_fmt(_median(fin))}"))
         g = getattr(T, "degeneracy", None)
         if g is not None:
             ok = bool(getattr(T, "well_determined", True))
             rows.append(("degeneracy g_H", f"{float(g):.4g} ({'well determined' if ok else '**ILL-DETERMINED**'})"))
-        if all_inliers is not None:
-            k = int(all_inliers.sum())
+        if self.inlier_count is not None:
+            k = self.inlier_count
             rob = self.robust or {}
             rows.append(("inliers", f"{k} of {self.n}" + (f" ({rob['kernel']}, threshold {_fmt(rob['threshold'])})"
                                                           if rob.get("kernel") else "")))
         tail = [
             ("rotation", f"{math.degrees(float(angle)):.9g}° about {_vec(axis)}"),
-            ("quaternion w x y z", _vec(T.quaternion)),
+            ("quaternion w x y z", _vec(quaternion)),
             ("translation", _vec(self.t)),
             ("scale", "%.12g" % self.s),
         ]
