@@ -292,6 +292,8 @@ def _merge(*bounds):
     bs = [b for b in bounds if b is not None]
     if not bs:
         return None
+    if len(bs) == 2:
+        return np.minimum(bs[0][0], bs[1][0]), np.maximum(bs[0][1], bs[1][1])
     return np.min([b[0] for b in bs], axis=0), np.max([b[1] for b in bs], axis=0)
 
 
@@ -312,7 +314,7 @@ def _needs_shift(bounds, shift) -> bool:
     lo, hi = bounds
     d = hi - lo
     extent = math.sqrt(float(d @ d)) or 1.0           # np.linalg.norm's own sum, without its overhead
-    return max(float(np.abs(lo - shift).max()), float(np.abs(hi - shift).max())) > 10.0 * extent
+    return max(map(abs, (lo - shift).tolist() + (hi - shift).tolist())) > 10.0 * extent
 
 
 def global_shift(*clouds, previous=None) -> np.ndarray:
@@ -636,7 +638,7 @@ def _fmt(v: float) -> str:
 
 
 def _vec(v) -> str:
-    return "(" + ", ".join("%.12g" % x for x in np.asarray(v, dtype=np.float64)) + ")"
+    return "(" + ", ".join(["%.12g" % x for x in np.asarray(v, dtype=np.float64).tolist()]) + ")"
 
 
 def _rgb(c) -> str:
@@ -654,7 +656,10 @@ def _residual_magnitudes(transform, src, tgt) -> np.ndarray:
 
 
 def _diagonal(bounds) -> float:
-    return 0.0 if bounds is None else float(np.linalg.norm(bounds[1] - bounds[0]))
+    if bounds is None:
+        return 0.0
+    d = bounds[1] - bounds[0]
+    return math.sqrt(float(d @ d))                    # np.linalg.norm of a vector, without its overhead
 
 
 def _apply(P, R, t, s) -> np.ndarray:
@@ -677,7 +682,7 @@ def _layer_stats(*clouds):
         X[i] = P.T
     if n:
         lo, hi = X.min(axis=2), X.max(axis=2)
-        if np.isfinite(lo).all() and np.isfinite(hi).all():
+        if math.isfinite(float(lo.sum()) + float(hi.sum())):    # else (or on overflow) by cloud
             sums = X[:2].sum(axis=2) / n
             return [(lo[i], hi[i]) for i in range(len(clouds))], [sums[0], sums[1]]
     return [_cloud_bounds(P) for P in clouds], [_centroid(P) for P in clouds[:2]]
@@ -841,6 +846,8 @@ class _Pair:
         return self
 
     def _shifted(self, sh) -> tuple:
+        if not sh.any():                              # x - 0 is x: only the cast
+            return tuple(X.astype(np.float32) for X in (self._S64, self._Q64, self._A64))
         return tuple(np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
                      for X in (self._S64, self._Q64, self._A64))
 
