@@ -225,6 +225,16 @@ def _make_lut(n: int = 1024) -> np.ndarray:
 _LUT = _make_lut()
 
 
+def _pack(rgb) -> np.ndarray:
+    """Opaque colours ``(n, 3)`` (uint8 values) as rerun's packed ``0xRRGGBBAA`` uint32 ``(n,)``: rerun takes
+    these as they are, where it packs ``(n, 3)`` colours itself (a few passes per column)."""
+    c = np.asarray(rgb, dtype=np.uint32).reshape(-1, 3)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | np.uint32(0xFF)
+
+
+_LUT32 = _pack(_LUT)
+
+
 def residual_colors(residuals, *, vmax=None) -> np.ndarray:
     """``(N, 3)`` uint8 colours of residual magnitudes: :data:`ALIGNED_COLOR` (teal) at 0, yellow at ``vmax``.
 
@@ -615,6 +625,7 @@ def open_recording(path) -> Recording | NullRecording:
 # the alignment scene
 # --------------------------------------------------------------------------------------------------
 _HIST_BINS = 16
+_EYE3 = np.eye(3)
 _CHUNK = 1 << 20
 _SCALE_COLORS = _ramp((np.arange(_HIST_BINS) + 0.5) / _HIST_BINS)
 # the colour scale's geometry (see _Pair._scale): its bars' x, the colour bar under them, the numbers under it
@@ -625,8 +636,9 @@ _SCALE_BAR[:, :, 0] = _SCALE_X[:, None]
 _SCALE_BAR[:, 0, 1], _SCALE_BAR[:, 1, 1] = 0.10, 0.16
 _SCALE_POS = np.array([[0.0, 0.32], [0.5 * _HIST_BINS * _SCALE_BW, 0.32], [_HIST_BINS * _SCALE_BW, 0.32],
                        [_SCALE_X[-1], 0.5]])
-_SCALE_OUTLIER_COLORS = np.vstack([_SCALE_COLORS, np.array([OUTLIER_COLOR], dtype=np.uint8)])
-_SCALE_MORE_COLORS = np.vstack([_SCALE_COLORS, _RAMP[-1:].astype(np.uint8)])
+_SCALE_OUTLIER_COLORS = _pack(np.vstack([_SCALE_COLORS, np.array([OUTLIER_COLOR], dtype=np.uint8)]))
+_SCALE_MORE_COLORS = _pack(np.vstack([_SCALE_COLORS, _RAMP[-1:].astype(np.uint8)]))
+_LINE_PACKED, _OUTLIER_PACKED = _pack(LINE_COLOR), _pack(OUTLIER_COLOR)
 
 
 def _ui_radius(points: float) -> list:
@@ -689,14 +701,14 @@ def _layer_stats(*clouds):
 
 
 def _finite_colors(m: np.ndarray, vmax: float) -> np.ndarray:
-    """:func:`residual_colors` of finite float64 magnitudes ``m >= 0`` (fewer passes, the same colours)."""
+    """:func:`residual_colors` of finite float64 magnitudes ``m >= 0``, packed (:func:`_pack`), in fewer passes."""
     if not (vmax > 0 and math.isfinite(vmax)):
-        return residual_colors(m, vmax=vmax)
+        return _pack(residual_colors(m, vmax=vmax))
     u = m / vmax
     np.clip(u, 0.0, 1.0, out=u)
     u *= len(_LUT) - 1
     u += 0.5
-    return _LUT[u.astype(np.intp)]
+    return _LUT32[u.astype(np.intp)]
 
 
 def _median(a: np.ndarray) -> float:
@@ -797,7 +809,8 @@ class _Pair:
         if not (self.vmax >= 0 and np.isfinite(self.vmax)):
             raise InputError(f"expected `residual_range` > 0, got {residual_range}")
         all_finite = mags.dtype == np.float64 and bool(np.isfinite(mags).all())
-        self.colors = _finite_colors(m, self.vmax) if all_finite else residual_colors(m, vmax=self.vmax)
+        # packed colours (_pack)
+        self.colors = _finite_colors(m, self.vmax) if all_finite else _pack(residual_colors(m, vmax=self.vmax))
         self.inliers = None if inliers is None else pick(inliers)
 
         # correspondences: drawn from the source in its own pose to the target
@@ -883,19 +896,21 @@ class _Pair:
                                                                "radii": ui(3.0)}))
         li = self.line_idx
         if len(li):
-            lines = np.stack([self.S[li], self.Q[li]], axis=1)
+            lines = np.empty((len(li), 2, 3), dtype=self.S.dtype)
+            lines[:, 0], lines[:, 1] = self.S[li], self.Q[li]
             if self.inliers is None:
-                colors = [LINE_COLOR]
+                colors = _LINE_PACKED
             else:
-                colors = np.where(self.inliers[li][:, None], np.array(LINE_COLOR), np.array(OUTLIER_COLOR))
-                colors = colors.astype(np.uint8)
+                colors = np.where(self.inliers[li], _LINE_PACKED, _OUTLIER_PACKED)
             out.append(("scene/correspondences", "LineStrips3D", {"strips": lines, "colors": colors,
                                                                   "radii": ui(0.5)}))
         L = self.axis_length
         M = self.s * self.R * L
-        out.append(("scene/axes/source", "Arrows3D", {"origins": np.tile(self.c_src, (3, 1)), "vectors": np.eye(3) * L,
+        origins = np.empty((2, 3, 3))
+        origins[0], origins[1] = self.c_src, self.c_al
+        out.append(("scene/axes/source", "Arrows3D", {"origins": origins[0], "vectors": _EYE3 * L,
                                                       "colors": _AXIS_COLORS, "labels": ["x", "y", "z"]}))
-        out.append(("scene/axes/aligned", "Arrows3D", {"origins": np.tile(self.c_al, (3, 1)), "vectors": M.T,
+        out.append(("scene/axes/aligned", "Arrows3D", {"origins": origins[1], "vectors": M.T,
                                                        "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
         out += self._labels()
         out += self._scale_fields
@@ -915,12 +930,16 @@ class _Pair:
 
     def _labels(self):
         """The layer names, written in their colours just above each layer."""
-        up = _up_vector(self.up)
+        k = "xyz".index(self.up[-1])
+        sign = -1.0 if self.up.startswith("-") else 1.0
         lift = 0.08 * (_diagonal(self.bounds) or 1.0)
 
-        def top(b):  # above the middle of a layer's bounding box
-            return np.zeros(3) if b is None else (b[0] + b[1]) / 2 + up * (float(np.dot(b[1] - b[0], np.abs(up))) / 2
-                                                                         + lift)
+        def top(b):  # above the middle of a layer's bounding box (along up: half its height, and the lift)
+            if b is None:
+                return np.zeros(3)
+            p = (b[0] + b[1]) / 2
+            p[k] += sign * (float(b[1][k] - b[0][k]) / 2 + lift)
+            return p
 
         al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
         pt = {"radii": _ui_radius(4.0), "show_labels": [True]}
