@@ -834,13 +834,48 @@ class _Pair:
         self.inlier_count = None if inliers is None else int(np.count_nonzero(inliers))
         self.inlier_fraction = None if inliers is None else self.inlier_count / n
         if inliers is None:
-            self._scale_fields = self._scale(fin, None)
+            self._hist = self._histogram(fin, None)
         else:   # the histogram of the finite inliers; every outlier in the last bar
-            self._scale_fields = self._scale(fin[inliers if all_finite else inliers[np.isfinite(mags)]],
+            self._hist = self._histogram(fin[inliers if all_finite else inliers[np.isfinite(mags)]],
                                              n - self.inlier_count)
         self._md = self._markdown_rows(transform, fin)
         if place:
             self.place(shift, previous_shift)
+
+    #: The small float64 vectors of a prepared pair (name, size) and its boxes: pickled packed in one array
+    #: (each pickled array costs a few microseconds, more than its bytes).
+    _VECTORS = (("R", 9), ("t", 3), ("_c", 3), ("_c_al64", 3), ("offset", 3))
+    _BOXES = ("_st", "_sb64", "_tb64", "_ab64")
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        if all(name in state for name, _ in self._VECTORS) and all(name in state for name in self._BOXES):
+            parts = [np.asarray(state.pop(name), dtype=np.float64).reshape(size) for name, size in self._VECTORS]
+            present = []
+            for name in self._BOXES:
+                b = state.pop(name)
+                present.append(b is not None)
+                parts += [] if b is None else [b[0], b[1]]
+            state["_packed"] = (np.concatenate(parts), tuple(present))
+        if isinstance(state.get("line_idx"), np.ndarray):   # _even_subsample(k, its length): made again
+            state["line_idx"] = len(state["line_idx"])
+        return state
+
+    def __setstate__(self, state) -> None:
+        packed = state.pop("_packed", None)
+        if isinstance(state.get("line_idx"), int):
+            state["line_idx"] = _even_subsample(state["k"], state["line_idx"])
+        self.__dict__.update(state)
+        if packed is not None:
+            flat, present = packed
+            i = 0
+            for name, size in self._VECTORS:
+                v = flat[i:i + size]
+                setattr(self, name, v.reshape(3, 3) if size == 9 else v)
+                i += size
+            for name, there in zip(self._BOXES, present):
+                setattr(self, name, (flat[i:i + 3], flat[i + 3:i + 6]) if there else None)
+                i += 6 if there else 0
 
     def place(self, shift=None, previous_shift=None) -> "_Pair":
         """Decide the shift (``shift``, else :func:`global_shift` of the pair kept at ``previous_shift``) and
@@ -859,10 +894,15 @@ class _Pair:
         return self
 
     def _shifted(self, sh) -> tuple:
-        if not sh.any():                              # x - 0 is x: only the cast
-            return tuple(X.astype(np.float32) for X in (self._S64, self._Q64, self._A64))
-        return tuple(np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
-                     for X in (self._S64, self._Q64, self._A64))
+        """The three layers in the shifted frame, float32, as one ``(3, k, 3)`` array (one array to pickle)."""
+        out = np.empty((3,) + self._S64.shape, dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for i, X in enumerate((self._S64, self._Q64, self._A64)):
+                if sh.any():
+                    np.subtract(X, sh, out=out[i], casting="same_kind")
+                else:                                 # x - 0 is x: only the cast
+                    out[i] = X
+        return out
 
     def fits(self, previous_shift=None) -> bool:
         """True when :meth:`place` can place the pair (not placed yet) after a pair with ``previous_shift``."""
@@ -913,7 +953,7 @@ class _Pair:
         out.append(("scene/axes/aligned", "Arrows3D", {"origins": origins[1], "vectors": M.T,
                                                        "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
         out += self._labels()
-        out += self._scale_fields
+        out += self._scale()
         out.append(("summary", "TextDocument", {"text": [self.markdown()], "media_type": ["text/markdown"]}))
         return out
 
@@ -949,17 +989,14 @@ class _Pair:
                 ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
                                                     "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self, m, outliers):
-        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers.
+    def _histogram(self, m, outliers) -> tuple:
+        """``([count per bin and the last bar's], outliers?)`` of the colour scale (:meth:`_scale`).
 
         ``m``: the finite residuals to count (of the inliers, with ``outliers`` the number of outliers, all
         counted in the last bar; else the last bar counts those above the scale).
         """
         nb, vmax = _HIST_BINS, self.vmax
-        if outliers is not None:
-            over, colors, over_label = outliers, _SCALE_OUTLIER_COLORS, "outliers"
-        else:
-            over, colors, over_label = int(np.count_nonzero(m > vmax)), _SCALE_MORE_COLORS, "more"
+        over = int(np.count_nonzero(m > vmax)) if outliers is None else outliers
         counts = np.empty(nb + 1, dtype=np.int64)
         if vmax > 0:  # bincount: several times faster than np.histogram on small pairs
             b = (m[m <= vmax] * (nb / vmax)).astype(np.intp)
@@ -969,6 +1006,14 @@ class _Pair:
             counts[:nb] = 0
             counts[0] = len(m) - over
         counts[nb] = over
+        return counts.tolist(), outliers is not None
+
+    def _scale(self):
+        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
+        nb, vmax = _HIST_BINS, self.vmax
+        counts, outliers = self._hist
+        colors, over_label = (_SCALE_OUTLIER_COLORS, "outliers") if outliers else (_SCALE_MORE_COLORS, "more")
+        counts = np.array(counts, dtype=np.int64)
         nz = np.flatnonzero(counts)
         h = counts[nz] / max(1, int(counts.max())) * _SCALE_HEIGHT
         x = _SCALE_X[nz]
