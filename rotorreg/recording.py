@@ -1208,10 +1208,12 @@ _BATCH_STATIC = {
 
 
 def _arrow_segments(rr, strips: np.ndarray):
-    """``(n, 2, 3)`` two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (no loop per strip)."""
+    """``(n, 2, 3)`` (or ``(n, 2, 2)``) two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (or
+    ``LineStrip2D``), without rerun's loop per strip."""
     import pyarrow as pa
 
-    kind = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+    batch = rr.components.LineStrip3DBatch if strips.shape[-1] == 3 else rr.components.LineStrip2DBatch
+    kind = batch._ARROW_DATATYPE
     flat = pa.array(np.ascontiguousarray(strips, dtype=np.float32).reshape(-1), type=pa.float32())
     points = pa.FixedSizeListArray.from_arrays(flat, type=kind.value_type)
     offsets = pa.array(np.arange(0, 2 * len(strips) + 1, 2, dtype=np.int32))
@@ -1278,10 +1280,15 @@ class BatchRecording(_ClosedOnExit):
             raise ValueError(f"recording {self.path} is already closed")
         row = len(self._steps)
         self._steps.append(int(step))
+        nbytes = 0
         for path, arch, fields in entries:
             key = (path, arch)
-            buf = self._buf.setdefault(key, {})
-            names = self._known.setdefault(key, set())
+            buf = self._buf.get(key)
+            if buf is None:
+                buf = self._buf[key] = {}
+            names = self._known.get(key)
+            if names is None:
+                names = self._known[key] = set()
             static = _BATCH_STATIC.get(key, ())
             for name, value in fields.items():
                 if name in static:
@@ -1290,9 +1297,13 @@ class BatchRecording(_ClosedOnExit):
                         self._rec._stream.log(path, getattr(self._rr, arch).from_fields(**{name: value}),
                                               static=True, strict=True)
                     continue
-                buf.setdefault(name, []).append((row, value))
-                names.add(name)
-                self._bytes += getattr(value, "nbytes", 64)
+                rows = buf.get(name)
+                if rows is None:
+                    rows = buf[name] = []
+                    names.add(name)
+                rows.append((row, value))
+                nbytes += value.nbytes if type(value) is np.ndarray else 64
+        self._bytes += nbytes
         self.pairs += 1
         if self._bytes > self._flush_bytes:
             self._flush()
@@ -1330,12 +1341,11 @@ class BatchRecording(_ClosedOnExit):
             for name in sorted(names):
                 rows = buf.get(name, [])
                 lengths = np.zeros(len(steps), dtype=np.int64)
-                for r, v in rows:
-                    lengths[r] = len(v)
+                lengths[[r for r, _ in rows]] = [len(v) for _, v in rows]
                 values = [v for _, v in rows if len(v)]
                 if values and isinstance(values[0], np.ndarray):
                     data = np.concatenate([np.asarray(v) for v in values])
-                    if (arch, name) == ("LineStrips3D", "strips"):   # rerun loops over the strips in Python
+                    if name == "strips":             # rerun loops over the strips in Python
                         data = _arrow_segments(rr, data)
                 else:
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
