@@ -37,6 +37,7 @@ aligned) side by side with one camera framing, the summary and the colour scale 
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -347,10 +348,14 @@ def _shift_for(b, previous=None) -> np.ndarray:
     return np.round((lo + hi) / 2.0 / grid) * grid
 
 
+@functools.lru_cache(maxsize=64)
 def _even_subsample(n: int, k: int) -> np.ndarray:
-    """``k`` indices out of ``range(n)``, evenly spread, strictly increasing, starting at 0."""
+    """``k`` indices out of ``range(n)``, evenly spread, strictly increasing, starting at 0 (read-only: cached,
+    the pairs of a batch mostly share their sizes)."""
     k = max(0, min(n, k))
-    return (np.arange(k, dtype=np.int64) * n) // k if k else np.zeros(0, dtype=np.int64)
+    idx = (np.arange(k, dtype=np.int64) * n) // k if k else np.zeros(0, dtype=np.int64)
+    idx.setflags(write=False)
+    return idx
 
 
 # --------------------------------------------------------------------------------------------------
@@ -886,10 +891,13 @@ class _Pair:
             raise InputError("expected shift zero for a compact prepared pair (see _Pair.fits)")
         self.shift = sh
         self.S, self.Q, self.A = self._f32 if self._f32 is not None else self._shifted(sh)
-        moved = (lambda b: None if b is None else (b[0] - sh, b[1] - sh))
-        self.bounds, self._abounds, self._sb, self._tb = map(moved, (self._st, self._ab64, self._sb64, self._tb64))
-        self.c_src = self._c - sh
-        self.c_al = self._c_al64 - sh
+        boxes = (self._st, self._ab64, self._sb64, self._tb64)
+        if sh.any():
+            boxes = [None if b is None else (b[0] - sh, b[1] - sh) for b in boxes]
+            self.c_src, self.c_al = self._c - sh, self._c_al64 - sh
+        else:                                         # x - 0 is x
+            self.c_src, self.c_al = self._c, self._c_al64
+        self.bounds, self._abounds, self._sb, self._tb = boxes
         del self._S64, self._Q64, self._A64, self._f32
         return self
 
@@ -1406,7 +1414,7 @@ class BatchRecording(_ClosedOnExit):
             lo, hi = pair.bounds
             self._lo = lo if self._lo is None else np.minimum(self._lo, lo)
             self._hi = hi if self._hi is None else np.maximum(self._hi, hi)
-            if np.all(np.isfinite(pair.offset)):
+            if all(map(math.isfinite, pair.offset.tolist())):
                 self._offset = self._offset + pair.offset
         return pair.info()
 
