@@ -1357,7 +1357,10 @@ class BatchRecording(_ClosedOnExit):
                         data = _arrow_segments(rr, data)
                 else:
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
-                columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
+                # from_fields, not columns(): columns() partitions a point column per point first (several
+                # passes over it), only to be partitioned again by pair here
+                columns += [b.partition(lengths)
+                            for b in getattr(rr, arch).from_fields(**{name: data}).as_component_batches()]
             rr.send_columns(path, indexes=index, columns=columns, recording=self._rec._stream, strict=True)
         self._segment += steps
         self._buf, self._steps, self._bytes = {}, [], 0
