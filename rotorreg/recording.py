@@ -636,6 +636,7 @@ _SCALE_COLORS = _ramp((np.arange(_HIST_BINS) + 0.5) / _HIST_BINS)
 # the colour scale's geometry (see _Pair._scale): its bars' x, the colour bar under them, the numbers under it
 _SCALE_BW, _SCALE_HEIGHT = 3.0 / (_HIST_BINS + 1), 1.0
 _SCALE_X = (np.arange(_HIST_BINS + 1) + 0.5) * _SCALE_BW
+_SCALE_X_LIST = _SCALE_X.tolist()
 _SCALE_BAR = np.empty((_HIST_BINS + 1, 2, 2))
 _SCALE_BAR[:, :, 0] = _SCALE_X[:, None]
 _SCALE_BAR[:, 0, 1], _SCALE_BAR[:, 1, 1] = 0.10, 0.16
@@ -984,9 +985,10 @@ class _Pair:
 
         def top(b):  # above the middle of a layer's bounding box (along up: half its height, and the lift)
             if b is None:
-                return np.zeros(3)
-            p = (b[0] + b[1]) / 2
-            p[k] += sign * (float(b[1][k] - b[0][k]) / 2 + lift)
+                return [0.0, 0.0, 0.0]
+            lo, hi = b[0].tolist(), b[1].tolist()
+            p = [(a + z) / 2 for a, z in zip(lo, hi)]
+            p[k] += sign * ((hi[k] - lo[k]) / 2 + lift)
             return p
 
         al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
@@ -1018,22 +1020,18 @@ class _Pair:
 
     def _scale(self):
         """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
-        nb, vmax = _HIST_BINS, self.vmax
+        vmax = self.vmax
         counts, outliers = self._hist
         colors, over_label = (_SCALE_OUTLIER_COLORS, "outliers") if outliers else (_SCALE_MORE_COLORS, "more")
-        counts = np.array(counts, dtype=np.int64)
-        nz = np.flatnonzero(counts)
-        h = counts[nz] / max(1, int(counts.max())) * _SCALE_HEIGHT
-        x = _SCALE_X[nz]
+        # in floats: a few numbers per pair, cheaper than numpy calls (the same IEEE operations)
+        nz = [i for i, c in enumerate(counts) if c]
+        most = max(1, max(counts))
+        bars = [(_SCALE_X_LIST[i], counts[i] / most * _SCALE_HEIGHT) for i in nz]
         # the colour bar under the baseline (constant), then the bars (y points down in 2D views)
-        bar = np.empty((nb + 1 + len(nz), 2, 2))
-        bar[:nb + 1] = _SCALE_BAR
-        bar[nb + 1:, :, 0] = x[:, None]
-        bar[nb + 1:, 0, 1], bar[nb + 1:, 1, 1] = 0.0, -np.maximum(h, 0.01)
-        pos = np.empty((4 + len(nz), 2))
-        pos[:4] = _SCALE_POS
-        pos[4:, 0], pos[4:, 1] = x, -h - 0.08
-        labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(c) for c in counts[nz].tolist()]
+        heights = np.array([[[x, 0.0], [x, -max(h, 0.01)]] for x, h in bars]).reshape(-1, 2, 2)
+        bar = np.concatenate([_SCALE_BAR, heights])
+        pos = np.concatenate([_SCALE_POS, np.array([[x, -h - 0.08] for x, h in bars]).reshape(-1, 2)])
+        labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(counts[i]) for i in nz]
         return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.concatenate([colors, colors[nz]]),
                                                     "radii": [0.42 * _SCALE_BW]}),
                 ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
