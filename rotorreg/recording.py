@@ -690,15 +690,22 @@ def _apply(P, R, t, s) -> np.ndarray:
     return A
 
 
+#: :func:`_layer_stats` copies clouds up to this size at once, bigger ones chunk by chunk.
+_SMALL_CLOUD = 1 << 16
+
+
 def _layer_stats(*clouds):
     """``([bounds of each cloud], [centroid of the first two])`` of ``(N, 3)`` clouds of one ``N``: one
     transposed copy, then one reduction per statistic (a reduction down the columns of ``(N, 3)`` is slow).
     Bounds as :func:`_cloud_bounds` (``None`` for no finite point), centroids as :func:`_centroid`."""
     n = len(clouds[0])
-    X = np.empty((len(clouds), 3, n))
-    for i, P in enumerate(clouds):
-        X[i] = P.T
+    if n > _SMALL_CLOUD:   # the bounds chunk by chunk (the min of the minima), the centroids as _centroid
+        chunks = [_layer_stats(*(P[a:a + _SMALL_CLOUD] for P in clouds))[0] for a in range(0, n, _SMALL_CLOUD)]
+        return [_merge(*(c[i] for c in chunks)) for i in range(len(clouds))], [_centroid(P) for P in clouds[:2]]
     if n:
+        X = np.empty((len(clouds), 3, n))
+        for i, P in enumerate(clouds):
+            X[i] = P.T
         lo, hi = X.min(axis=2), X.max(axis=2)
         if math.isfinite(float(lo.sum()) + float(hi.sum())):    # else (or on overflow) by cloud
             sums = X[:2].sum(axis=2) / n
