@@ -37,6 +37,7 @@ aligned) side by side with one camera framing, the summary and the colour scale 
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -48,6 +49,7 @@ import numpy as np
 
 from .errors import DependencyError, FileError, InputError
 from .files import OutputGroup
+from .transform import Transform
 
 __all__ = [
     "Recording",
@@ -224,6 +226,16 @@ def _make_lut(n: int = 1024) -> np.ndarray:
 _LUT = _make_lut()
 
 
+def _pack(rgb) -> np.ndarray:
+    """Opaque colours ``(n, 3)`` (uint8 values) as rerun's packed ``0xRRGGBBAA`` uint32 ``(n,)``: rerun takes
+    these as they are, where it packs ``(n, 3)`` colours itself (a few passes per column)."""
+    c = np.asarray(rgb, dtype=np.uint32).reshape(-1, 3)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | np.uint32(0xFF)
+
+
+_LUT32 = _pack(_LUT)
+
+
 def residual_colors(residuals, *, vmax=None) -> np.ndarray:
     """``(N, 3)`` uint8 colours of residual magnitudes: :data:`ALIGNED_COLOR` (teal) at 0, yellow at ``vmax``.
 
@@ -291,6 +303,8 @@ def _merge(*bounds):
     bs = [b for b in bounds if b is not None]
     if not bs:
         return None
+    if len(bs) == 2:
+        return np.minimum(bs[0][0], bs[1][0]), np.maximum(bs[0][1], bs[1][1])
     return np.min([b[0] for b in bs], axis=0), np.max([b[1] for b in bs], axis=0)
 
 
@@ -311,7 +325,7 @@ def _needs_shift(bounds, shift) -> bool:
     lo, hi = bounds
     d = hi - lo
     extent = math.sqrt(float(d @ d)) or 1.0           # np.linalg.norm's own sum, without its overhead
-    return max(float(np.abs(lo - shift).max()), float(np.abs(hi - shift).max())) > 10.0 * extent
+    return max(map(abs, (lo - shift).tolist() + (hi - shift).tolist())) > 10.0 * extent
 
 
 def global_shift(*clouds, previous=None) -> np.ndarray:
@@ -334,10 +348,14 @@ def _shift_for(b, previous=None) -> np.ndarray:
     return np.round((lo + hi) / 2.0 / grid) * grid
 
 
+@functools.lru_cache(maxsize=64)
 def _even_subsample(n: int, k: int) -> np.ndarray:
-    """``k`` indices out of ``range(n)``, evenly spread, strictly increasing, starting at 0."""
+    """``k`` indices out of ``range(n)``, evenly spread, strictly increasing, starting at 0 (read-only: cached,
+    the pairs of a batch mostly share their sizes)."""
     k = max(0, min(n, k))
-    return (np.arange(k, dtype=np.int64) * n) // k if k else np.zeros(0, dtype=np.int64)
+    idx = (np.arange(k, dtype=np.int64) * n) // k if k else np.zeros(0, dtype=np.int64)
+    idx.setflags(write=False)
+    return idx
 
 
 # --------------------------------------------------------------------------------------------------
@@ -612,8 +630,21 @@ def open_recording(path) -> Recording | NullRecording:
 # the alignment scene
 # --------------------------------------------------------------------------------------------------
 _HIST_BINS = 16
+_EYE3 = np.eye(3)
 _CHUNK = 1 << 20
 _SCALE_COLORS = _ramp((np.arange(_HIST_BINS) + 0.5) / _HIST_BINS)
+# the colour scale's geometry (see _Pair._scale): its bars' x, the colour bar under them, the numbers under it
+_SCALE_BW, _SCALE_HEIGHT = 3.0 / (_HIST_BINS + 1), 1.0
+_SCALE_X = (np.arange(_HIST_BINS + 1) + 0.5) * _SCALE_BW
+_SCALE_X_LIST = _SCALE_X.tolist()
+_SCALE_BAR = np.empty((_HIST_BINS + 1, 2, 2))
+_SCALE_BAR[:, :, 0] = _SCALE_X[:, None]
+_SCALE_BAR[:, 0, 1], _SCALE_BAR[:, 1, 1] = 0.10, 0.16
+_SCALE_POS = np.array([[0.0, 0.32], [0.5 * _HIST_BINS * _SCALE_BW, 0.32], [_HIST_BINS * _SCALE_BW, 0.32],
+                       [_SCALE_X[-1], 0.5]])
+_SCALE_OUTLIER_COLORS = _pack(np.vstack([_SCALE_COLORS, np.array([OUTLIER_COLOR], dtype=np.uint8)]))
+_SCALE_MORE_COLORS = _pack(np.vstack([_SCALE_COLORS, _RAMP[-1:].astype(np.uint8)]))
+_LINE_PACKED, _OUTLIER_PACKED = _pack(LINE_COLOR), _pack(OUTLIER_COLOR)
 
 
 def _ui_radius(points: float) -> list:
@@ -625,7 +656,7 @@ def _fmt(v: float) -> str:
 
 
 def _vec(v) -> str:
-    return "(" + ", ".join("%.12g" % x for x in np.asarray(v, dtype=np.float64)) + ")"
+    return "(" + ", ".join(["%.12g" % x for x in np.asarray(v, dtype=np.float64).tolist()]) + ")"
 
 
 def _rgb(c) -> str:
@@ -643,7 +674,64 @@ def _residual_magnitudes(transform, src, tgt) -> np.ndarray:
 
 
 def _diagonal(bounds) -> float:
-    return 0.0 if bounds is None else float(np.linalg.norm(bounds[1] - bounds[0]))
+    if bounds is None:
+        return 0.0
+    d = bounds[1] - bounds[0]
+    return math.sqrt(float(d @ d))                    # np.linalg.norm of a vector, without its overhead
+
+
+def _apply(P, R, t, s) -> np.ndarray:
+    """``s · P Rᵀ + t`` with the arithmetic of :meth:`Transform.apply` (the same bits), in place."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        A = P @ R.T
+        if s != 1.0:
+            A *= s
+        A += t
+    return A
+
+
+#: :func:`_layer_stats` copies clouds up to this size at once, bigger ones chunk by chunk.
+_SMALL_CLOUD = 1 << 16
+
+
+def _layer_stats(*clouds):
+    """``([bounds of each cloud], [centroid of the first two])`` of ``(N, 3)`` clouds of one ``N``: one
+    transposed copy, then one reduction per statistic (a reduction down the columns of ``(N, 3)`` is slow).
+    Bounds as :func:`_cloud_bounds` (``None`` for no finite point), centroids as :func:`_centroid`."""
+    n = len(clouds[0])
+    if n > _SMALL_CLOUD:   # the bounds chunk by chunk (the min of the minima), the centroids as _centroid
+        chunks = [_layer_stats(*(P[a:a + _SMALL_CLOUD] for P in clouds))[0] for a in range(0, n, _SMALL_CLOUD)]
+        return [_merge(*(c[i] for c in chunks)) for i in range(len(clouds))], [_centroid(P) for P in clouds[:2]]
+    if n:
+        X = np.empty((len(clouds), 3, n))
+        for i, P in enumerate(clouds):
+            X[i] = P.T
+        lo, hi = X.min(axis=2), X.max(axis=2)
+        if math.isfinite(float(lo.sum()) + float(hi.sum())):    # else (or on overflow) by cloud
+            sums = X[:2].sum(axis=2) / n
+            return [(lo[i], hi[i]) for i in range(len(clouds))], [sums[0], sums[1]]
+    return [_cloud_bounds(P) for P in clouds], [_centroid(P) for P in clouds[:2]]
+
+
+def _finite_colors(m: np.ndarray, vmax: float) -> np.ndarray:
+    """:func:`residual_colors` of finite float64 magnitudes ``m >= 0``, packed (:func:`_pack`), in fewer passes."""
+    if not (vmax > 0 and math.isfinite(vmax)):
+        return _pack(residual_colors(m, vmax=vmax))
+    u = m / vmax
+    np.clip(u, 0.0, 1.0, out=u)
+    u *= len(_LUT) - 1
+    u += 0.5
+    return _LUT32[u.astype(np.intp)]
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D array without NaN, non-empty: one partition."""
+    n = len(a)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
 
 
 class _Pair:
@@ -671,10 +759,19 @@ class _Pair:
         R, t, s = _single_transform(transform)
         self.up = check_up(up)
         n = self.n = len(src)
+        self.subsampled = n > int(max_points)
+        A_all = None                                  # T(source) of all points, when it is computed anyway
         if residuals is None:
             cached = getattr(transform, "residuals", None)
-            mags = np.asarray(cached) if isinstance(cached, np.ndarray) and cached.shape == (n,) else \
-                _residual_magnitudes(transform, src, tgt)
+            if isinstance(cached, np.ndarray) and cached.shape == (n,):
+                mags = np.asarray(cached)
+            elif not self.subsampled and n <= _CHUNK and type(transform).apply is Transform.apply:
+                A_all = _apply(src, R, t, s)          # Transform.apply's arithmetic: the same residuals
+                with np.errstate(invalid="ignore", over="ignore"):
+                    d = A_all - tgt
+                    mags = np.sqrt(np.einsum("ij,ij->i", d, d))
+            else:
+                mags = _residual_magnitudes(transform, src, tgt)
         else:
             mags = _magnitudes(residuals)
             if mags.shape != (n,):
@@ -689,7 +786,6 @@ class _Pair:
         self.robust = getattr(transform, "robust", None)
 
         # subsample (the same indices in all layers: they correspond by index)
-        self.subsampled = n > int(max_points)
         idx = _even_subsample(n, int(max_points)) if self.subsampled else None
         pick = (lambda a: a[idx]) if self.subsampled else (lambda a: a)
         S, Q, m = pick(src), pick(tgt), pick(mags)
@@ -699,17 +795,16 @@ class _Pair:
             self.faces.append(None if faces is None or self.subsampled else _faces(faces, len(pts)))
         self.faces_dropped = self.subsampled and (source_faces is not None or target_faces is not None)
 
-        # the bounds and the aligned points (unshifted: the shift is decided by :meth:`place`)
-        sb, tb = _cloud_bounds(S), _cloud_bounds(Q)
+        # the bounds, centroids and aligned points (unshifted: the shift is decided by :meth:`place`)
+        A = A_all if A_all is not None else _apply(S, R, t, s)
+        (sb, tb, ab), (c, cq) = _layer_stats(S, Q, A)
         bounds_st = _merge(sb, tb)
-        with np.errstate(invalid="ignore", over="ignore"):
-            A = np.einsum("ij,kj->ik", S, s * R) + t
         self._S64, self._Q64, self._A64 = S, Q, A
         self._f32 = None
         if compact and not place and not _shift_for(bounds_st).any():
             self._f32 = self._shifted(np.zeros(3))
             self._S64 = self._Q64 = self._A64 = None
-        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, _cloud_bounds(A)
+        self._st, self._sb64, self._tb64, self._ab64 = bounds_st, sb, tb, ab
 
         # residual scale
         size = _diagonal(tb) or _diagonal(bounds_st)
@@ -726,32 +821,74 @@ class _Pair:
             self.range_rule = f"{RESIDUAL_RANGE_FRACTION:.0%} of the target's bounding-box diagonal"
         if not (self.vmax >= 0 and np.isfinite(self.vmax)):
             raise InputError(f"expected `residual_range` > 0, got {residual_range}")
-        self.colors = residual_colors(m, vmax=self.vmax)
+        all_finite = mags.dtype == np.float64 and bool(np.isfinite(mags).all())
+        # packed colours (_pack)
+        self.colors = _finite_colors(m, self.vmax) if all_finite else _pack(residual_colors(m, vmax=self.vmax))
         self.inliers = None if inliers is None else pick(inliers)
 
         # correspondences: drawn from the source in its own pose to the target
         li = _even_subsample(self.k, int(max_lines))
         self.line_idx = li
         # axes of the source frame at its centroid, and mapped by T
-        c = self._c = _centroid(S)
+        self._c = c
         self.axis_length = 0.2 * (_diagonal(sb) or 1.0)
-        self.offset = _centroid(Q) - c   # source → target, in *before*
+        self.offset = cq - c   # source → target, in *before*
         with np.errstate(invalid="ignore", over="ignore"):
             self._c_al64 = s * (R @ c) + t
         self.R, self.t, self.s = R, t, s
         self.size = size
         self.summary, self.title = summary, title
         # what the residuals give (the full arrays are not kept: a prepared pair is sent between processes)
-        fin = mags[np.isfinite(mags)]
+        fin = mags if all_finite else mags[np.isfinite(mags)]
         rmse = getattr(transform, "rmse", None)
         self.rmse = float(np.sqrt(np.mean(fin * fin))) if rmse is None and fin.size else rmse
         self.max = float(fin.max()) if fin.size else None
         self.degeneracy = getattr(transform, "degeneracy", None)
-        self.inlier_fraction = None if inliers is None else float(inliers.mean())
-        self._scale_fields = self._scale(mags, inliers)
-        self._md = self._markdown_rows(transform, fin, inliers)
+        self.inlier_count = None if inliers is None else int(np.count_nonzero(inliers))
+        self.inlier_fraction = None if inliers is None else self.inlier_count / n
+        if inliers is None:
+            self._hist = self._histogram(fin, None)
+        else:   # the histogram of the finite inliers; every outlier in the last bar
+            self._hist = self._histogram(fin[inliers if all_finite else inliers[np.isfinite(mags)]],
+                                             n - self.inlier_count)
+        self._md = self._markdown_rows(transform, fin)
         if place:
             self.place(shift, previous_shift)
+
+    #: The small float64 vectors of a prepared pair (name, size) and its boxes: pickled packed in one array
+    #: (each pickled array costs a few microseconds, more than its bytes).
+    _VECTORS = (("R", 9), ("t", 3), ("_c", 3), ("_c_al64", 3), ("offset", 3))
+    _BOXES = ("_st", "_sb64", "_tb64", "_ab64")
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        if all(name in state for name, _ in self._VECTORS) and all(name in state for name in self._BOXES):
+            parts = [np.asarray(state.pop(name), dtype=np.float64).reshape(size) for name, size in self._VECTORS]
+            present = []
+            for name in self._BOXES:
+                b = state.pop(name)
+                present.append(b is not None)
+                parts += [] if b is None else [b[0], b[1]]
+            state["_packed"] = (np.concatenate(parts), tuple(present))
+        if isinstance(state.get("line_idx"), np.ndarray):   # _even_subsample(k, its length): made again
+            state["line_idx"] = len(state["line_idx"])
+        return state
+
+    def __setstate__(self, state) -> None:
+        packed = state.pop("_packed", None)
+        if isinstance(state.get("line_idx"), int):
+            state["line_idx"] = _even_subsample(state["k"], state["line_idx"])
+        self.__dict__.update(state)
+        if packed is not None:
+            flat, present = packed
+            i = 0
+            for name, size in self._VECTORS:
+                v = flat[i:i + size]
+                setattr(self, name, v.reshape(3, 3) if size == 9 else v)
+                i += size
+            for name, there in zip(self._BOXES, present):
+                setattr(self, name, (flat[i:i + 3], flat[i + 3:i + 6]) if there else None)
+                i += 6 if there else 0
 
     def place(self, shift=None, previous_shift=None) -> "_Pair":
         """Decide the shift (``shift``, else :func:`global_shift` of the pair kept at ``previous_shift``) and
@@ -762,16 +899,26 @@ class _Pair:
             raise InputError("expected shift zero for a compact prepared pair (see _Pair.fits)")
         self.shift = sh
         self.S, self.Q, self.A = self._f32 if self._f32 is not None else self._shifted(sh)
-        moved = (lambda b: None if b is None else (b[0] - sh, b[1] - sh))
-        self.bounds, self._abounds, self._sb, self._tb = map(moved, (self._st, self._ab64, self._sb64, self._tb64))
-        self.c_src = self._c - sh
-        self.c_al = self._c_al64 - sh
+        boxes = (self._st, self._ab64, self._sb64, self._tb64)
+        if sh.any():
+            boxes = [None if b is None else (b[0] - sh, b[1] - sh) for b in boxes]
+            self.c_src, self.c_al = self._c - sh, self._c_al64 - sh
+        else:                                         # x - 0 is x
+            self.c_src, self.c_al = self._c, self._c_al64
+        self.bounds, self._abounds, self._sb, self._tb = boxes
         del self._S64, self._Q64, self._A64, self._f32
         return self
 
     def _shifted(self, sh) -> tuple:
-        return tuple(np.subtract(X, sh, out=np.empty(X.shape, np.float32), casting="same_kind")
-                     for X in (self._S64, self._Q64, self._A64))
+        """The three layers in the shifted frame, float32, as one ``(3, k, 3)`` array (one array to pickle)."""
+        out = np.empty((3,) + self._S64.shape, dtype=np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for i, X in enumerate((self._S64, self._Q64, self._A64)):
+                if sh.any():
+                    np.subtract(X, sh, out=out[i], casting="same_kind")
+                else:                                 # x - 0 is x: only the cast
+                    out[i] = X
+        return out
 
     def fits(self, previous_shift=None) -> bool:
         """True when :meth:`place` can place the pair (not placed yet) after a pair with ``previous_shift``."""
@@ -805,22 +952,24 @@ class _Pair:
                                                                "radii": ui(3.0)}))
         li = self.line_idx
         if len(li):
-            lines = np.stack([self.S[li], self.Q[li]], axis=1)
+            lines = np.empty((len(li), 2, 3), dtype=self.S.dtype)
+            lines[:, 0], lines[:, 1] = self.S[li], self.Q[li]
             if self.inliers is None:
-                colors = [LINE_COLOR]
+                colors = _LINE_PACKED
             else:
-                colors = np.where(self.inliers[li][:, None], np.array(LINE_COLOR), np.array(OUTLIER_COLOR))
-                colors = colors.astype(np.uint8)
+                colors = np.where(self.inliers[li], _LINE_PACKED, _OUTLIER_PACKED)
             out.append(("scene/correspondences", "LineStrips3D", {"strips": lines, "colors": colors,
                                                                   "radii": ui(0.5)}))
         L = self.axis_length
         M = self.s * self.R * L
-        out.append(("scene/axes/source", "Arrows3D", {"origins": np.tile(self.c_src, (3, 1)), "vectors": np.eye(3) * L,
+        origins = np.empty((2, 3, 3))
+        origins[0], origins[1] = self.c_src, self.c_al
+        out.append(("scene/axes/source", "Arrows3D", {"origins": origins[0], "vectors": _EYE3 * L,
                                                       "colors": _AXIS_COLORS, "labels": ["x", "y", "z"]}))
-        out.append(("scene/axes/aligned", "Arrows3D", {"origins": np.tile(self.c_al, (3, 1)), "vectors": M.T,
+        out.append(("scene/axes/aligned", "Arrows3D", {"origins": origins[1], "vectors": M.T,
                                                        "colors": _AXIS_COLORS, "labels": ["T x", "T y", "T z"]}))
         out += self._labels()
-        out += self._scale_fields
+        out += self._scale()
         out.append(("summary", "TextDocument", {"text": [self.markdown()], "media_type": ["text/markdown"]}))
         return out
 
@@ -837,12 +986,17 @@ class _Pair:
 
     def _labels(self):
         """The layer names, written in their colours just above each layer."""
-        up = _up_vector(self.up)
+        k = "xyz".index(self.up[-1])
+        sign = -1.0 if self.up.startswith("-") else 1.0
         lift = 0.08 * (_diagonal(self.bounds) or 1.0)
 
-        def top(b):  # above the middle of a layer's bounding box
-            return np.zeros(3) if b is None else (b[0] + b[1]) / 2 + up * (float(np.dot(b[1] - b[0], np.abs(up))) / 2
-                                                                         + lift)
+        def top(b):  # above the middle of a layer's bounding box (along up: half its height, and the lift)
+            if b is None:
+                return [0.0, 0.0, 0.0]
+            lo, hi = b[0].tolist(), b[1].tolist()
+            p = [(a + z) / 2 for a, z in zip(lo, hi)]
+            p[k] += sign * ((hi[k] - lo[k]) / 2 + lift)
+            return p
 
         al = "aligned (colour = residual)" if self.inliers is None else "aligned inliers / outliers (magenta)"
         pt = {"radii": _ui_radius(4.0), "show_labels": [True]}
@@ -852,49 +1006,51 @@ class _Pair:
                 ("scene/labels/after", "Points3D", {"positions": np.array([top(self._abounds)]), "labels": [al],
                                                     "colors": [ALIGNED_COLOR], **pt})]
 
-    def _scale(self, mags, all_inliers):
-        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
+    def _histogram(self, m, outliers) -> tuple:
+        """``([count per bin and the last bar's], outliers?)`` of the colour scale (:meth:`_scale`).
+
+        ``m``: the finite residuals to count (of the inliers, with ``outliers`` the number of outliers, all
+        counted in the last bar; else the last bar counts those above the scale).
+        """
         nb, vmax = _HIST_BINS, self.vmax
-        width, height = 3.0, 1.0
-        bw = width / (nb + 1)
-        m = mags
-        fin = np.isfinite(m)
-        if all_inliers is not None:
-            over, m = int((~all_inliers).sum()), m[all_inliers & fin]
-            over_color, over_label = OUTLIER_COLOR, "outliers"
-        else:
-            over, m = int((m[fin] > vmax).sum()), m[fin]
-            over_color, over_label = tuple(_RAMP[-1].astype(int)), "more"
+        over = int(np.count_nonzero(m > vmax)) if outliers is None else outliers
+        counts = np.empty(nb + 1, dtype=np.int64)
         if vmax > 0:  # bincount: several times faster than np.histogram on small pairs
             b = (m[m <= vmax] * (nb / vmax)).astype(np.intp)
-            counts = np.bincount(np.minimum(b, nb - 1), minlength=nb)
+            np.minimum(b, nb - 1, out=b)
+            counts[:nb] = np.bincount(b, minlength=nb)
         else:
-            counts = np.zeros(nb, dtype=np.int64)
+            counts[:nb] = 0
             counts[0] = len(m) - over
-        counts = np.append(counts, over)
-        x = (np.arange(nb + 1) + 0.5) * bw
-        h = counts / max(1, counts.max()) * height
-        colors = np.vstack([_SCALE_COLORS, np.array([over_color], dtype=np.uint8)])
-        nz = np.flatnonzero(counts)
-        # the colour bar under the baseline, then the bars (y points down in 2D views)
-        bar = np.empty((nb + 1 + len(nz), 2, 2))
-        bar[:nb + 1, :, 0] = x[:, None]
-        bar[:nb + 1, 0, 1], bar[:nb + 1, 1, 1] = 0.10, 0.16
-        bar[nb + 1:, :, 0] = x[nz, None]
-        bar[nb + 1:, 0, 1], bar[nb + 1:, 1, 1] = 0.0, -np.maximum(h[nz], 0.01)
-        pos = np.empty((4 + len(nz), 2))
-        pos[:3, 0], pos[:3, 1] = (0.0, 0.5 * nb * bw, nb * bw), 0.32
-        pos[3] = x[-1], 0.5
-        pos[4:, 0], pos[4:, 1] = x[nz], -h[nz] - 0.08
-        labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(c) for c in counts[nz].tolist()]
-        return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.vstack([colors, colors[nz]]),
-                                                    "radii": [0.42 * bw]}),
+        counts[nb] = over
+        return counts.tolist(), outliers is not None
+
+    def _scale(self):
+        """The colour scale: a histogram of residuals, bars in the colours of the aligned points, with numbers."""
+        vmax = self.vmax
+        counts, outliers = self._hist
+        colors, over_label = (_SCALE_OUTLIER_COLORS, "outliers") if outliers else (_SCALE_MORE_COLORS, "more")
+        # in floats: a few numbers per pair, cheaper than numpy calls (the same IEEE operations)
+        nz = [i for i, c in enumerate(counts) if c]
+        most = max(1, max(counts))
+        bars = [(_SCALE_X_LIST[i], counts[i] / most * _SCALE_HEIGHT) for i in nz]
+        # the colour bar under the baseline (constant), then the bars (y points down in 2D views)
+        heights = np.array([[[x, 0.0], [x, -max(h, 0.01)]] for x, h in bars]).reshape(-1, 2, 2)
+        bar = np.concatenate([_SCALE_BAR, heights])
+        pos = np.concatenate([_SCALE_POS, np.array([[x, -h - 0.08] for x, h in bars]).reshape(-1, 2)])
+        labels = ["%.3g" % (v * vmax) for v in (0.0, 0.5, 1.0)] + [over_label] + [str(counts[i]) for i in nz]
+        return [("residuals/bars", "LineStrips2D", {"strips": bar, "colors": np.concatenate([colors, colors[nz]]),
+                                                    "radii": [0.42 * _SCALE_BW]}),
                 ("residuals/labels", "Points2D", {"positions": pos, "labels": labels, "colors": [(200, 200, 200)],
                                                   "radii": [0.01], "show_labels": [True]})]
 
-    def _markdown_rows(self, T, fin, all_inliers) -> tuple:
+    def _markdown_rows(self, T, fin) -> tuple:
         """The summary rows before and after the shift's (which :meth:`markdown` adds), as ``(head, tail)``."""
-        axis, angle = T.axis_angle
+        quaternion = T.quaternion
+        w, x, y, z = (float(v) for v in np.asarray(quaternion, dtype=np.float64).reshape(4))
+        v = math.sqrt(x * x + y * y + z * z)           # Transform.axis_angle, in floats
+        angle = 2.0 * math.atan2(v, w)
+        axis = (x / v, y / v, z / v) if v > 0 else (1.0, 0.0, 0.0)
         rows = [
             ("source", f"blue {_rgb(SOURCE_COLOR)}, in its own pose (*before*)"),
             ("target", f"orange {_rgb(TARGET_COLOR)}; dimmed under the aligned points in *after*"),
@@ -906,19 +1062,19 @@ class _Pair:
         rows.append(("rmse", (f"before {_fmt(before)} → " if before is not None else "")
                      + (f"after **{_fmt(rmse)}**" if rmse is not None else "n/a")))
         if fin.size:
-            rows.append(("residual max / median", f"{_fmt(fin.max())} / {_fmt(float(np.median(fin)))}"))
+            rows.append(("residual max / median", f"{_fmt(self.max)} / {_fmt(_median(fin))}"))
         g = getattr(T, "degeneracy", None)
         if g is not None:
             ok = bool(getattr(T, "well_determined", True))
             rows.append(("degeneracy g_H", f"{float(g):.4g} ({'well determined' if ok else '**ILL-DETERMINED**'})"))
-        if all_inliers is not None:
-            k = int(all_inliers.sum())
+        if self.inlier_count is not None:
+            k = self.inlier_count
             rob = self.robust or {}
             rows.append(("inliers", f"{k} of {self.n}" + (f" ({rob['kernel']}, threshold {_fmt(rob['threshold'])})"
                                                           if rob.get("kernel") else "")))
         tail = [
             ("rotation", f"{math.degrees(float(angle)):.9g}° about {_vec(axis)}"),
-            ("quaternion w x y z", _vec(T.quaternion)),
+            ("quaternion w x y z", _vec(quaternion)),
             ("translation", _vec(self.t)),
             ("scale", "%.12g" % self.s),
         ]
@@ -1065,10 +1221,12 @@ _BATCH_STATIC = {
 
 
 def _arrow_segments(rr, strips: np.ndarray):
-    """``(n, 2, 3)`` two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (no loop per strip)."""
+    """``(n, 2, 3)`` (or ``(n, 2, 2)``) two-point line strips as the Arrow array of rerun's ``LineStrip3D`` (or
+    ``LineStrip2D``), without rerun's loop per strip."""
     import pyarrow as pa
 
-    kind = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+    batch = rr.components.LineStrip3DBatch if strips.shape[-1] == 3 else rr.components.LineStrip2DBatch
+    kind = batch._ARROW_DATATYPE
     flat = pa.array(np.ascontiguousarray(strips, dtype=np.float32).reshape(-1), type=pa.float32())
     points = pa.FixedSizeListArray.from_arrays(flat, type=kind.value_type)
     offsets = pa.array(np.arange(0, 2 * len(strips) + 1, 2, dtype=np.int32))
@@ -1135,10 +1293,15 @@ class BatchRecording(_ClosedOnExit):
             raise ValueError(f"recording {self.path} is already closed")
         row = len(self._steps)
         self._steps.append(int(step))
+        nbytes = 0
         for path, arch, fields in entries:
             key = (path, arch)
-            buf = self._buf.setdefault(key, {})
-            names = self._known.setdefault(key, set())
+            buf = self._buf.get(key)
+            if buf is None:
+                buf = self._buf[key] = {}
+            names = self._known.get(key)
+            if names is None:
+                names = self._known[key] = set()
             static = _BATCH_STATIC.get(key, ())
             for name, value in fields.items():
                 if name in static:
@@ -1147,9 +1310,13 @@ class BatchRecording(_ClosedOnExit):
                         self._rec._stream.log(path, getattr(self._rr, arch).from_fields(**{name: value}),
                                               static=True, strict=True)
                     continue
-                buf.setdefault(name, []).append((row, value))
-                names.add(name)
-                self._bytes += getattr(value, "nbytes", 64)
+                rows = buf.get(name)
+                if rows is None:
+                    rows = buf[name] = []
+                    names.add(name)
+                rows.append((row, value))
+                nbytes += value.nbytes if type(value) is np.ndarray else 64
+        self._bytes += nbytes
         self.pairs += 1
         if self._bytes > self._flush_bytes:
             self._flush()
@@ -1187,16 +1354,18 @@ class BatchRecording(_ClosedOnExit):
             for name in sorted(names):
                 rows = buf.get(name, [])
                 lengths = np.zeros(len(steps), dtype=np.int64)
-                for r, v in rows:
-                    lengths[r] = len(v)
+                lengths[[r for r, _ in rows]] = [len(v) for _, v in rows]
                 values = [v for _, v in rows if len(v)]
                 if values and isinstance(values[0], np.ndarray):
                     data = np.concatenate([np.asarray(v) for v in values])
-                    if (arch, name) == ("LineStrips3D", "strips"):   # rerun loops over the strips in Python
+                    if name == "strips":             # rerun loops over the strips in Python
                         data = _arrow_segments(rr, data)
                 else:
                     data = [x for v in values for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
-                columns += list(getattr(rr, arch).columns(**{name: data}).partition(lengths))
+                # from_fields, not columns(): columns() partitions a point column per point first (several
+                # passes over it), only to be partitioned again by pair here
+                columns += [b.partition(lengths)
+                            for b in getattr(rr, arch).from_fields(**{name: data}).as_component_batches()]
             rr.send_columns(path, indexes=index, columns=columns, recording=self._rec._stream, strict=True)
         self._segment += steps
         self._buf, self._steps, self._bytes = {}, [], 0
@@ -1253,7 +1422,7 @@ class BatchRecording(_ClosedOnExit):
             lo, hi = pair.bounds
             self._lo = lo if self._lo is None else np.minimum(self._lo, lo)
             self._hi = hi if self._hi is None else np.maximum(self._hi, hi)
-            if np.all(np.isfinite(pair.offset)):
+            if all(map(math.isfinite, pair.offset.tolist())):
                 self._offset = self._offset + pair.offset
         return pair.info()
 
