@@ -481,7 +481,7 @@ def write_outputs(report, src, tgt, P, Q, info, *, output, matrix_out, aligned, 
             tmp = group.stage(rerun)
             faces_ok = info["identity"]
             notes = [f"{report.data['method']} method: `{src.path}` ({src.format}) → `{tgt.path}` ({tgt.format})"]
-            with open_recording(str(tmp)) as rec:
+            with open_recording(str(tmp), staged=True) as rec:     # the group commits it with the other outputs
                 log_alignment(rec, P, Q, res if report.initial is None else report.transform, residuals=None,
                               source_faces=src.faces if faces_ok else None,
                               target_faces=tgt.faces if faces_ok else None,

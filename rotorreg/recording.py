@@ -415,7 +415,8 @@ def _abandon(stream, group) -> None:
         stream.disconnect()
     except Exception:  # pragma: no cover - best effort during cleanup / interpreter shutdown
         pass
-    group.discard()
+    if group is not None:
+        group.discard()
 
 
 class _ClosedOnExit:
@@ -448,7 +449,7 @@ class Recording(_ClosedOnExit):
 
     enabled = True
 
-    def __init__(self, path):
+    def __init__(self, path, *, staged=False):
         rr = import_rerun()
         self._rr = rr
         self.path = Path(path)
@@ -456,8 +457,9 @@ class Recording(_ClosedOnExit):
         if not stream.is_enabled():
             raise FileError(self.path, f"cannot write a recording: Rerun logging is disabled by the environment "
                                        f"(RERUN={os.environ.get('RERUN', '')!r}); unset RERUN")
-        self._group = OutputGroup()
-        self._tmp_path = str(self._group.stage(self.path))
+        # staged: `path` is a temporary file of the caller's OutputGroup, which commits or removes it
+        self._group = None if staged else OutputGroup()
+        self._tmp_path = str(self.path) if staged else str(self._group.stage(self.path))
         try:
             stream.save(self._tmp_path)
         except (RuntimeError, OSError) as e:
@@ -563,7 +565,8 @@ class Recording(_ClosedOnExit):
             self._finalizer()
             raise FileError(self.path, f"cannot finish the recording: {e}") from e
         self._finalizer.detach()
-        self._group.commit()
+        if self._group is not None:
+            self._group.commit()
 
     def discard(self) -> None:
         """Abandon the recording: remove the temporary file, leave ``path`` untouched. Idempotent."""
@@ -621,9 +624,11 @@ class NullRecording:
         return "NullRecording()"
 
 
-def open_recording(path) -> Recording | NullRecording:
-    """A :class:`Recording` writing ``path``, or a :class:`NullRecording` if ``path`` is ``None``."""
-    return NullRecording() if path is None else Recording(path)
+def open_recording(path, *, staged=False) -> Recording | NullRecording:
+    """A :class:`Recording` writing ``path``, or a :class:`NullRecording` if ``path`` is ``None``. ``staged``:
+    ``path`` is a temporary file staged by the caller's :class:`rotorreg.files.OutputGroup`, which commits it
+    (the recording then writes it directly, without staging a file of its own)."""
+    return NullRecording() if path is None else Recording(path, staged=staged)
 
 
 # --------------------------------------------------------------------------------------------------
