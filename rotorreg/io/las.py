@@ -280,7 +280,35 @@ def _lib_error(p, what, exc) -> FileError:
     return FileError(p, f"{what}: {text}")
 
 
-class LasChunks:
+class _StoredIntegers:
+    """What both chunk readers derive from their ``integers(size)`` (the stored ``X, Y, Z``, chunk by chunk) and
+    their ``scale_offset`` (``(6,)``: the header's scales, then its offsets)."""
+
+    def scale(self, ints) -> np.ndarray:
+        """``(k, 3)`` float64 ``X·scale + offset`` of ``(k, 3)`` stored integers (any row stride)."""
+        out = ints.astype(np.float64)           # a contiguous copy: the arithmetic below runs flat
+        k = len(out)
+        if getattr(self, "_tiles", None) is None or len(self._tiles[0]) < 3 * k:
+            so = self.scale_offset
+            self._tiles = (np.tile(so[:3], k), np.tile(so[3:], k))
+        flat = out.reshape(-1)
+        flat *= self._tiles[0][:3 * k]
+        flat += self._tiles[1][:3 * k]
+        return out
+
+    def raw_chunks(self, size: int = CHUNK_POINTS):
+        """Yield ``(ints, scale_offset)``: the stored ``X, Y, Z`` and :attr:`scale_offset`."""
+        so = self.scale_offset
+        for ints in self.integers(size):
+            yield ints, so
+
+    def chunks(self, size: int = CHUNK_POINTS):
+        """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
+        for ints in self.integers(size):
+            yield self.scale(ints)
+
+
+class LasChunks(_StoredIntegers):
     """A LAS/LAZ file opened for reading in chunks.
 
     Parameters
@@ -352,18 +380,6 @@ class LasChunks:
         """``(k, 3)`` float64 coordinates of a chunk of records: ``X·scale + offset``."""
         return self.scale(self._xyz_view(rec.array if hasattr(rec, "array") else rec))
 
-    def scale(self, ints) -> np.ndarray:
-        """``(k, 3)`` float64 ``X·scale + offset`` of ``(k, 3)`` stored integers (any row stride)."""
-        h = self.header
-        out = ints.astype(np.float64)           # a contiguous copy: the arithmetic below runs flat
-        k = len(out)
-        if getattr(self, "_tiles", None) is None or len(self._tiles[0]) < 3 * k:
-            self._tiles = (np.tile(np.asarray(h.scales, np.float64), k), np.tile(np.asarray(h.offsets, np.float64), k))
-        flat = out.reshape(-1)
-        flat *= self._tiles[0][:3 * k]
-        flat += self._tiles[1][:3 * k]
-        return out
-
     @staticmethod
     def _xyz_view(records: np.ndarray) -> np.ndarray:
         """The ``X, Y, Z`` of point records as an ``(k, 3)`` int32 view: every point format starts with them."""
@@ -401,17 +417,6 @@ class LasChunks:
         h = self.header
         return np.concatenate([np.asarray(h.scales, np.float64), np.asarray(h.offsets, np.float64)])
 
-    def raw_chunks(self, size: int = CHUNK_POINTS):
-        """Yield ``(ints, scale_offset)``: the stored ``X, Y, Z`` (:meth:`integers`) and :attr:`scale_offset`."""
-        so = self.scale_offset
-        for ints in self.integers(size):
-            yield ints, so
-
-    def chunks(self, size: int = CHUNK_POINTS):
-        """Yield ``(k, 3)`` float64 coordinates in file order, chunk by chunk."""
-        for ints in self.integers(size):
-            yield self.scale(ints)
-
     def close(self) -> None:
         try:
             self._reader.close()
@@ -429,7 +434,7 @@ class LasChunks:
 _RECORD_SIZES = {0: 20, 1: 28, 2: 26, 3: 34, 4: 57, 5: 63, 6: 30, 7: 36, 8: 38, 9: 59, 10: 67}
 
 
-class LasRecords:
+class LasRecords(_StoredIntegers):
     """An uncompressed LAS file's point records read in chunks straight from its bytes, without laspy (which
     takes about 0.3 s to import): the public header parsed here, checked as :class:`LasChunks` checks it (point
     format, record length, a point count that disagrees with the file's size, VLRs that run into the points).
@@ -498,18 +503,6 @@ class LasRecords:
                                                f"the data ends after {done + got // length}")
                 done += k
                 yield buf[:k * length].reshape(k, length)[:, :12].view("<i4")
-
-    def raw_chunks(self, size: int = CHUNK_POINTS):
-        so = self.scale_offset
-        for ints in self.integers(size):
-            yield ints, so
-
-    def chunks(self, size: int = CHUNK_POINTS):
-        for ints in self.integers(size):
-            out = ints.astype(np.float64)
-            out *= self.scale_offset[:3]
-            out += self.scale_offset[3:]
-            yield out
 
     def crs(self) -> dict | None:
         """:func:`crs_info` of the file, from the bytes of its VLRs and EVLRs."""
