@@ -57,6 +57,24 @@ def read_bytes(p: Path, limit: int | None = None, what: str = "file") -> bytes:
     return raw
 
 
+def read_records(p: Path, offset: int, count: int, record_size: int, buffer, truncated):
+    """Read ``count`` fixed-size records from byte ``offset`` of ``p`` into ``buffer`` (a writable byte array of a
+    whole number of records), a bufferful at a time: yields the number of records now at its start. A file that
+    ends early raises FileError with ``truncated(records read)``."""
+    per = len(buffer) // record_size
+    view = memoryview(buffer)
+    with open(p, "rb") as fh:
+        fh.seek(offset)
+        done = 0
+        while done < count:
+            k = min(per, count - done)
+            got = fh.readinto(view[:k * record_size])
+            if got != k * record_size:
+                raise FileError(p, truncated(done + got // record_size))
+            done += k
+            yield k
+
+
 def same_file(a, b) -> bool:
     """True when ``a`` and ``b`` name one file (links followed); by resolved path if either is missing."""
     try:

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import FileError
 from ..files import one_line as _one_line
+from ..files import read_records as _read_records
 from ._common import _require
 
 __all__ = ["LasChunks", "LasRecords", "load_las", "save_las", "write_moved", "crs_info", "LOADERS", "SAVERS", "CHUNKED"]
@@ -296,6 +297,9 @@ class _StoredIntegers:
         flat += self._tiles[1][:3 * k]
         return out
 
+    def _truncated(self, read: int) -> str:
+        return f"truncated: the header declares {self.count} point records, the data ends after {read}"
+
     def raw_chunks(self, size: int = CHUNK_POINTS):
         """Yield ``(ints, scale_offset)``: the stored ``X, Y, Z`` and :attr:`scale_offset`."""
         so = self.scale_offset
@@ -398,18 +402,9 @@ class LasChunks(_StoredIntegers):
             return
         h = self.header
         buf = np.empty(min(size, self.count), dtype=h.point_format.dtype())
-        raw = buf.view(np.uint8)
-        with open(self.path, "rb") as fh:
-            fh.seek(int(h.offset_to_point_data))
-            done = 0
-            while done < self.count:
-                k = min(len(buf), self.count - done)
-                got = fh.readinto(raw[:k * buf.itemsize])
-                if got != k * buf.itemsize:
-                    raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
-                                               f"the data ends after {done + got // buf.itemsize}")
-                done += k
-                yield self._xyz_view(buf[:k])
+        for k in _read_records(self.path, int(h.offset_to_point_data), self.count, buf.itemsize, buf.view(np.uint8),
+                               self._truncated):
+            yield self._xyz_view(buf[:k])
 
     @property
     def scale_offset(self) -> np.ndarray:
@@ -492,17 +487,8 @@ class LasRecords(_StoredIntegers):
         reused buffer, in file order."""
         length = self.record_size
         buf = np.empty(min(size, self.count) * length, dtype=np.uint8)
-        with open(self.path, "rb") as fh:
-            fh.seek(self._offset)
-            done = 0
-            while done < self.count:
-                k = min(len(buf) // length, self.count - done)
-                got = fh.readinto(memoryview(buf)[:k * length])
-                if got != k * length:
-                    raise FileError(self.path, f"truncated: the header declares {self.count} point records, "
-                                               f"the data ends after {done + got // length}")
-                done += k
-                yield buf[:k * length].reshape(k, length)[:, :12].view("<i4")
+        for k in _read_records(self.path, self._offset, self.count, length, buf, self._truncated):
+            yield buf[:k * length].reshape(k, length)[:, :12].view("<i4")
 
     def crs(self) -> dict | None:
         """:func:`crs_info` of the file, from the bytes of its VLRs and EVLRs."""

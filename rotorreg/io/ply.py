@@ -9,6 +9,7 @@ import numpy as np
 from ..errors import FileError
 from ..files import one_line as _one_line
 from ..files import read_bytes as _read_bytes
+from ..files import read_records as _read_records
 from ._common import (
     NORMAL_NAMES,
     _check_number_text,
@@ -322,22 +323,16 @@ class PlyChunks:
                     and f[1][1] == f[0][1] + t.itemsize and f[2][1] == f[0][1] + 2 * t.itemsize)
         buf = np.empty(min(size, self.count), dtype=d)
         raw = buf.view(np.uint8)
-        with open(self.path, "rb") as fh:
-            fh.seek(self._offset)
-            done = 0
-            while done < self.count:
-                k = min(len(buf), self.count - done)
-                got = fh.readinto(raw[:k * d.itemsize])
-                if got != k * d.itemsize:
-                    raise FileError(self.path, f"truncated PLY: the data ends after {done + got // d.itemsize} "
-                                               f"of {self.count} vertex records")
-                rec = buf[:k]
-                if adjacent:
-                    rows = raw[:k * d.itemsize].reshape(k, d.itemsize)[:, f[0][1]:f[0][1] + 3 * t.itemsize].view(t)
-                else:
-                    rows = np.stack([rec[c].astype(np.float64) for c in "xyz"], axis=1)
-                done += k
-                yield rows, None
+
+        def truncated(read):
+            return f"truncated PLY: the data ends after {read} of {self.count} vertex records"
+
+        for k in _read_records(self.path, self._offset, self.count, d.itemsize, raw, truncated):
+            if adjacent:
+                rows = raw[:k * d.itemsize].reshape(k, d.itemsize)[:, f[0][1]:f[0][1] + 3 * t.itemsize].view(t)
+            else:
+                rows = np.stack([buf[:k][c].astype(np.float64) for c in "xyz"], axis=1)
+            yield rows, None
 
     def chunks(self, size: int = 1 << 18):
         for rows, _ in self.raw_chunks(size):
