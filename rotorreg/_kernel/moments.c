@@ -438,7 +438,6 @@ static void small_moments(const problem_t *pr, int centre, moments_t *m)
 {
     const double *x = (const double *)pr->p, *y = (const double *)pr->q;
     const kidx_t n = pr->n;
-    double c[3] = {0, 0, 0}, d[3] = {0, 0, 0}, o[18];
     if (!centre) {
         double u[11];
         small_uncentred(n, x, y, u);
@@ -449,22 +448,18 @@ static void small_moments(const problem_t *pr, int centre, moments_t *m)
         m->total = (double)n;
         return;
     }
-    {
-        double s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0;
-        for (kidx_t i = 0; i < n; i++) {
-            s0 += x[3 * i]; s1 += x[3 * i + 1]; s2 += x[3 * i + 2];
-            t0 += y[3 * i]; t1 += y[3 * i + 1]; t2 += y[3 * i + 2];
-        }
-        c[0] = s0 / n; c[1] = s1 / n; c[2] = s2 / n;
-        d[0] = t0 / n; d[1] = t1 / n; d[2] = t2 / n;
+    double s0 = 0, s1 = 0, s2 = 0, t0 = 0, t1 = 0, t2 = 0, o[18];
+    for (kidx_t i = 0; i < n; i++) {
+        s0 += x[3 * i]; s1 += x[3 * i + 1]; s2 += x[3 * i + 2];
+        t0 += y[3 * i]; t1 += y[3 * i + 1]; t2 += y[3 * i + 2];
     }
+    const double c[3] = {s0 / n, s1 / n, s2 / n}, d[3] = {t0 / n, t1 / n, t2 / n};
     block_sums(n, x, y, NULL, c, d, o, 0);
-    double W = o[0], r[3] = {0, 0, 0}, u[3] = {0, 0, 0};
-    if (centre)
-        for (int i = 0; i < 3; i++) {
-            r[i] = o[1 + i] / W;
-            u[i] = o[4 + i] / W;
-        }
+    double W = o[0], r[3], u[3];
+    for (int i = 0; i < 3; i++) {
+        r[i] = o[1 + i] / W;
+        u[i] = o[4 + i] / W;
+    }
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) m->b[3 * i + j] = o[7 + 3 * i + j] - W * r[i] * u[j];
     m->spp = o[16] - W * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
